@@ -54,13 +54,14 @@ _PRESETS = {
     # An ordinary lens with mild distortion and an off-centre principal point.
     "mild": lambda: Camera.overhead(f_px=420, height_cm=260, dist=(-0.08, 0.01, 0.0005, -0.0003),
                                     principal_px=(324.0, 236.5)),
-    # Equidistant fisheye low over the field: far from any polynomial of r^2 in the pinhole.
-    "fisheye": lambda: Camera.overhead(f_px=255, height_cm=150, model="fisheye",
-                                       dist=(0.02, -0.01, 0.0, 0.0)),
-    # Moustache: barrel in the middle, pincushion at the rim, with a rational term and
-    # thin-prism terms that the five-coefficient model lacks.
+    # A strong equidistant fisheye low over the field (1 m): far from any polynomial of r^2
+    # in the pinhole model over the board's angles (up to 52 degrees off axis).
+    "fisheye": lambda: Camera.overhead(f_px=190, height_cm=100, model="fisheye",
+                                       dist=(-0.05, 0.02, 0.0, 0.0)),
+    # Moustache (barrel in the middle, pincushion at the rim, a rational term) with the
+    # decentring and thin-prism terms of a cheap lens, which the five-coefficient model lacks.
     "moustache": lambda: Camera.overhead(dist=(-0.45, 0.55, 0.002, -0.001, -0.15, 0.25, 0.0, 0.0,
-                                               0.004, -0.002, 0.003, 0.001)),
+                                               0.012, -0.006, 0.010, 0.004)),
     # The default lens with a smooth non-radial warp of the image (about 1.5 px).
     "warp": lambda: Camera.overhead(warp_px=(1.5, 1.2, 420.0)),
 }
