@@ -97,22 +97,34 @@ def cmd_config(args: argparse.Namespace) -> int:
 
 
 def _add_run(sub) -> None:
-    p = sub.add_parser("run", help="run the daemon")
+    p = sub.add_parser("run", help="run the daemon (the simulated field when no source is given)")
     _common(p)
-    p.add_argument("--frames", type=int, default=120, help="frames to render")
+    p.add_argument("--source", help="sim, v4l2:/dev/videoN, video:PATH or images:DIR")
+    p.add_argument("--model", help="ONNX model file (default: the store's current model)")
+    p.add_argument("--frames", type=int, default=0, help="stop after N frames (0: run on)")
+    p.add_argument("--seconds", type=float, default=0, help="stop after this long (0: run on)")
+    p.add_argument("--fast", action="store_true", help="replay as fast as possible")
+    p.add_argument("--loop", action="store_true", help="replay: start again at the end")
+    p.add_argument("--print", action="store_true", dest="print_",
+                   help="write one JSON frame message per line to standard output")
+    p.add_argument("--camera-height-cm", type=float, help="measured camera height")
+    p.add_argument("--no-zenoh", action="store_true", help="do not open a Zenoh session")
+    p.add_argument("--serial", help="serial port for the binary output (overrides serial.port)")
     p.set_defaults(func=cmd_run)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    # Until the frame loop exists, the main job renders the simulated field and says so.
-    cfg = _load(args, {})
+    cfg = _load(args, {
+        "source.spec": args.source, "model.path": args.model,
+        "source.fast": True if args.fast else None, "source.loop": True if args.loop else None,
+        "calibration.camera_height_cm": args.camera_height_cm,
+        "zenoh.enabled": False if args.no_zenoh else None, "serial.port": args.serial})
     setup_logging(cfg.log.level, args.verbose)
-    from vision_server.sim import SimWorld, write_sim
+    from vision_server.service import Service
 
-    log.warning("the frame loop is not built yet: rendering the simulated field to out/sim")
-    write_sim("out/sim", args.frames, SimWorld(cfg))
-    print("rendered the simulated field to out/sim (the frame loop is not built yet)")
-    return 0
+    svc = Service(cfg, args.config or "command line", print_frames=args.print_,
+                  max_frames=args.frames)
+    return svc.run(seconds=args.seconds)
 
 
 COMMANDS: list[Callable] = [_add_run, _add_sim, _add_config]

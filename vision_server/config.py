@@ -101,7 +101,7 @@ class SimConfig:
                                     "other, as a fraction", lo=0, hi=0.9)
     supersample: int = _opt(4, "samples per pixel side for objects (accuracy against speed)",
                             lo=1, hi=16)
-    period_s: float = _opt(4.0, "motion repeats after this time; frames are cached, so the "
+    period_s: float = _opt(2.0, "motion repeats after this time; frames are cached, so the "
                            "live source renders each one once", lo=0.1, hi=600)
     seed: int = _opt(0, "random seed of the scene and the noise", lo=0)
 

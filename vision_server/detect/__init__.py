@@ -1,0 +1,409 @@
+"""Detection of robots and the ball in pixels, coarse to fine.
+
+1. Candidates: a class map of every `step`-th pixel (one BGR565 conversion and one table
+   lookup), whose team-colour and orange blobs are found with `findContours` (cheap, unlike
+   `connectedComponentsWithStats` on a whole frame).
+2. All robot windows at full resolution in one batch: colour classes, then colour fractions
+   per pixel (each pixel unmixed between its class and its neighbour's, with colours measured
+   in the same window), so centroids are sub-pixel and blended seams do not read as a third
+   colour. The marker's pose is refined inside oriented masks of its own patches, which keeps
+   touching robots apart, and each ID colour is voted inside its own front square.
+3. The ball: the best orange candidate by size, roundness and continuity with the last frame.
+
+Everything here is in pixels; `pipeline` maps the results to the field.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from vision_server.config import DetectConfig
+from vision_server.detect.colors import SEED_BIT, ColorTable
+from vision_server.markers import MarkerLayout
+
+
+@dataclass(frozen=True)
+class RobotObs:
+    team: str
+    id: int
+    rear_px: tuple[float, float]  # team patch centre
+    front_px: tuple[float, float]  # centre of the two ID patches
+    centre_px: tuple[float, float]  # centre of the marker (the robot's top)
+    confidence: float
+
+
+@dataclass(frozen=True)
+class BallObs:
+    px: tuple[float, float]
+    confidence: float
+
+
+@dataclass
+class Detections:
+    robots: list[RobotObs]
+    ball: BallObs | None
+    candidates: int = 0
+    dropped: int = 0  # patterns seen but not published (ambiguous, incomplete, duplicate)
+
+
+class ScaleMap:
+    """Pixels per centimetre at the robots' top height across the image, from the model (a
+    coarse grid, looked up nearest), or one value when there is no model."""
+
+    def __init__(self, image_size: tuple[int, int], mapper=None, z_cm: float = 7.5,
+                 default_px_per_cm: float = 0.0) -> None:
+        w, h = image_size
+        self.default = default_px_per_cm
+        self.grid = None
+        if mapper is not None:
+            gu, gv = np.linspace(0, w - 1, 17), np.linspace(0, h - 1, 13)
+            u, v = np.meshgrid(gu, gv)
+            px = np.stack([u.ravel(), v.ravel()], -1)
+            d = 1.0
+            fx = (mapper(px + [d, 0], z_cm) - mapper(px - [d, 0], z_cm)) / (2 * d)
+            fy = (mapper(px + [0, d], z_cm) - mapper(px - [0, d], z_cm)) / (2 * d)
+            det = np.abs(fx[:, 0] * fy[:, 1] - fx[:, 1] * fy[:, 0])
+            with np.errstate(divide="ignore", invalid="ignore"):
+                s = 1.0 / np.sqrt(det)
+            s = np.where(np.isfinite(s) & (s > 0), s, np.nan)
+            if np.isfinite(s).any():
+                s = np.where(np.isfinite(s), s, np.nanmedian(s))
+                self.grid = s.reshape(len(gv), len(gu))
+                self._sx, self._sy = (len(gu) - 1) / max(w - 1, 1), (len(gv) - 1) / max(h - 1, 1)
+
+    def at(self, px: np.ndarray) -> np.ndarray:
+        px = np.asarray(px, float).reshape(-1, 2)
+        if self.grid is None:
+            return np.full(len(px), self.default)
+        i = np.clip(np.rint(px[:, 1] * self._sy).astype(int), 0, self.grid.shape[0] - 1)
+        j = np.clip(np.rint(px[:, 0] * self._sx).astype(int), 0, self.grid.shape[1] - 1)
+        return self.grid[i, j]
+
+    @property
+    def known(self) -> bool:
+        return self.grid is not None or self.default > 0
+
+
+class Detector:
+    """Robots and ball in one BGR frame; see the module docstring. Not thread-safe: one per
+    frame loop (it remembers the last ball)."""
+
+    def __init__(self, colors: ColorTable, layout: MarkerLayout, cfg: DetectConfig,
+                 ball_diameter_cm: float, scale: ScaleMap) -> None:
+        self.colors = colors
+        self.layout = layout
+        self.cfg = cfg
+        self.ball_r_cm = ball_diameter_cm / 2
+        self.scale = scale
+        self._last_ball: np.ndarray | None = None
+        self._auto_scale = 0.0  # running px/cm estimate when there is no model
+        lay = layout
+        tp, lp = lay.team_patch, lay.left_patch
+        self._team_area_cm2 = tp.area_cm2
+        self._id_area_cm2 = lp.area_cm2 * 2
+        self._a_team, self._a_front = tp.centre[0], lp.centre[0]
+        self._lever_cm = self._a_front - self._a_team
+        self._team_rect = (tp.a_min, tp.a_max, tp.b_min, tp.b_max)
+        self._front_rect = (lp.a_min, lp.a_max, lay.right_patch.b_min, lp.b_max)
+        self.n_classes = len(colors.names)
+
+    # --- scale ---------------------------------------------------------------------------
+
+    def _px_per_cm(self, px: np.ndarray, coarse_areas_px: np.ndarray) -> np.ndarray:
+        if self.scale.known:
+            return self.scale.at(px)
+        # No model: the team patches' own size tells the scale (smoothed over frames).
+        if len(coarse_areas_px):
+            est = math.sqrt(float(np.median(coarse_areas_px)) / self._team_area_cm2)
+            self._auto_scale = est if not self._auto_scale else 0.9 * self._auto_scale + 0.1 * est
+        return np.full(len(px), self._auto_scale or 1.0)
+
+    # --- the frame -----------------------------------------------------------------------
+
+    def detect(self, bgr: np.ndarray) -> Detections:
+        h, w = bgr.shape[:2]
+        probe = self.scale.at(np.array([[w / 2, h / 2]]))[0] if self.scale.known else (
+            self._auto_scale or 0.0)
+        top_px = self.layout.size_cm * probe if probe > 0 else 12.0
+        step = int(max(1, min(8, top_px // 5)))
+        # The coarse class map: BGR565 of the whole frame (cheap), looked up at every step-th
+        # pixel through a strided view (copying a strided colour image costs ten times more).
+        code = cv2.cvtColor(bgr, cv2.COLOR_BGR2BGR565).view(np.uint16)[::step, ::step, 0]
+        cls = np.take(self.colors.lut, code)
+        seeds: list[tuple[float, float, float, int]] = []  # u, v, area px, team class
+        ball_cands: list[tuple[float, float, float]] = []
+        ball_code = self.colors.ball_id | SEED_BIT
+        for cid in (1 | SEED_BIT, 2 | SEED_BIT, ball_code):
+            mask = cv2.compare(cls, cid, cv2.CMP_EQ)
+            contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+            for cnt in contours:
+                m = cv2.moments(cnt)
+                # polygon area of the pixel centres plus half the perimeter: the pixel count
+                area = (m["m00"] + 0.5 * cv2.arcLength(cnt, True) + 1.0) * step * step
+                if m["m00"] > 0:
+                    u, v = m["m10"] / m["m00"] * step, m["m01"] / m["m00"] * step
+                else:
+                    u, v = float(cnt[:, 0, 0].mean()) * step, float(cnt[:, 0, 1].mean()) * step
+                if cid == ball_code:
+                    ball_cands.append((u, v, area))
+                else:
+                    seeds.append((u, v, area, cid & ~SEED_BIT))
+        centres = np.array([s_[:2] for s_ in seeds]).reshape(-1, 2)
+        areas = np.array([s_[2] for s_ in seeds])
+        sc = self._px_per_cm(centres, areas)
+        expect = self._team_area_cm2 * sc * sc
+        ratio = areas / np.maximum(expect, 1e-9)
+        seeds_px, seeds_cls, seeds_s = [], [], []
+        for i, (u, v, area, k) in enumerate(seeds):
+            if ratio[i] < self.cfg.min_patch_fraction * 0.5:
+                continue  # a speck, not a patch
+            n = int(round(ratio[i])) if ratio[i] > 1.6 else 1
+            if n > 1:
+                # several same-team patches in one blob (touching robots): split it
+                for c in self._split(cls, u, v, area, step, k, n):
+                    seeds_px.append(c)
+                    seeds_cls.append(k)
+                    seeds_s.append(sc[i])
+            else:
+                seeds_px.append((u, v))
+                seeds_cls.append(k)
+                seeds_s.append(sc[i])
+        robots, dropped = self._robots(bgr, np.array(seeds_px, float).reshape(-1, 2),
+                                       np.array(seeds_cls, int), np.array(seeds_s, float))
+        ball = self._ball(bgr, ball_cands, robots)
+        return Detections(robots, ball, len(seeds_px) + len(ball_cands), dropped)
+
+    def _split(self, cls, u, v, area, step, k, n):
+        """k-means centres of a blob's pixels that holds n team patches."""
+        r = int(math.ceil(math.sqrt(area) / step)) + 2
+        y0, x0 = max(int(v / step) - r, 0), max(int(u / step) - r, 0)
+        sub = cls[y0:y0 + 2 * r + 1, x0:x0 + 2 * r + 1]
+        ys, xs = np.nonzero(sub == (k | SEED_BIT))
+        if len(xs) < 2 * n:
+            return [(u, v)]
+        pts = (np.c_[xs + x0, ys + y0] * step).astype(np.float32)
+        crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 0.1)
+        _, _, cen = cv2.kmeans(pts, n, None, crit, 3, cv2.KMEANS_PP_CENTERS)
+        return [tuple(c) for c in cen]
+
+    # --- robots --------------------------------------------------------------------------
+
+    def _windows(self, bgr: np.ndarray, centres: np.ndarray, half: int):
+        """Pixels in a (2 half + 1)^2 window around each centre, flattened: colours (P, 3),
+        coordinates (P,), the window each pixel belongs to (P,), and whether it lies inside
+        the image."""
+        h, w = bgr.shape[:2]
+        off = np.arange(-half, half + 1)
+        n = len(off)
+        cu = np.rint(centres[:, 0]).astype(int)
+        cv = np.rint(centres[:, 1]).astype(int)
+        uu = np.broadcast_to(cu[:, None, None] + off[None, None, :], (len(cu), n, n))
+        vv = np.broadcast_to(cv[:, None, None] + off[None, :, None], (len(cu), n, n))
+        inside = ((uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)).ravel()
+        col = bgr[np.clip(vv, 0, h - 1), np.clip(uu, 0, w - 1)].reshape(-1, 3)
+        rid = np.repeat(np.arange(len(cu)), n * n)
+        return col, uu.ravel().astype(np.float32), vv.ravel().astype(np.float32), rid, inside, n
+
+    def _unmix(self, col: np.ndarray, rid: np.ndarray, inside: np.ndarray, n_win: int, n: int):
+        """Each pixel's class, its neighbour class and the share alpha of its own class:
+        boundary pixels are split between their class and the first differing 4-neighbour's
+        by projecting their colour onto the line between the two classes' colours, measured
+        on the window's pure pixels (a per-robot colour model: lighting and compression
+        shift colours away from the configured ones)."""
+        k = self.n_classes
+        cls = (self.colors.classify(col) & ~np.uint8(SEED_BIT)).astype(np.int32)
+        cls[~inside] = 0
+        g = cls.reshape(n_win, n, n)
+        # Neighbour classes by shifted slices (np.pad costs more than all of this).
+        up, down, lt, rt = (np.empty_like(g) for _ in range(4))
+        up[:, 1:], up[:, :1] = g[:, :-1], g[:, :1]
+        down[:, :-1], down[:, -1:] = g[:, 1:], g[:, -1:]
+        lt[:, :, 1:], lt[:, :, :1] = g[:, :, :-1], g[:, :, :1]
+        rt[:, :, :-1], rt[:, :, -1:] = g[:, :, 1:], g[:, :, -1:]
+        nbrs = [x.ravel() for x in (up, down, lt, rt)]
+        pure = (nbrs[0] == cls) & (nbrs[1] == cls) & (nbrs[2] == cls) & (nbrs[3] == cls)
+        idx = rid * k + cls
+        pi = idx[pure]
+        count = np.bincount(pi, minlength=n_win * k)
+        colf = col.astype(np.float32)
+        pc = colf[pure]
+        mu = np.empty((n_win * k, 3), np.float32)
+        for c in range(3):
+            mu[:, c] = np.bincount(pi, weights=pc[:, c], minlength=n_win * k)
+        nominal = np.tile(self.colors.nominal_bgr.astype(np.float32), (n_win, 1))
+        have = count > 0
+        mu[have] /= count[have, None]
+        mu[~have] = nominal[~have]
+        # Unclassified pixels are blends at a marker's edge: their other end is the window's
+        # background (the carpet's colour there), not black.
+        bg = self.colors.background_id
+        mu[np.arange(n_win) * k] = mu[np.arange(n_win) * k + bg]
+        # The partner: of the differing 4-neighbours' classes, the one whose blend with this
+        # pixel's class explains its colour best (least residual off the line between them).
+        mu_h = mu[idx]
+        colf_h = colf - mu_h
+        best_res = np.full(len(cls), np.inf, np.float32)
+        partner = cls.copy()
+        alpha = np.ones(len(cls), np.float32)
+        base = rid * k
+        for nb in nbrs:
+            d = mu_h - mu[base + nb]  # own colour minus the neighbour's
+            dd = np.maximum(np.einsum("ij,ij->i", d, d), 1e-3)
+            # colour = mu_n + a (mu_h - mu_n)  <=>  colour - mu_h = (a - 1) d
+            a = 1.0 + np.einsum("ij,ij->i", colf_h, d) / dd
+            np.clip(a, 0.0, 1.0, out=a)
+            res = colf_h - (a - 1.0)[:, None] * d
+            res = np.einsum("ij,ij->i", res, res)
+            better = (nb != cls) & (res < best_res)
+            best_res = np.where(better, res, best_res)
+            partner = np.where(better, nb, partner)
+            alpha = np.where(better, a, alpha)
+        edge = partner != cls
+        return cls, partner, edge, alpha
+
+    @staticmethod
+    def _weight(cls, partner, edge, alpha, k) -> np.ndarray:
+        """The share of each pixel covered by class k (k a scalar or per-pixel array)."""
+        return alpha * (cls == k) + (1.0 - alpha) * ((partner == k) & edge)
+
+    def _robots(self, bgr: np.ndarray, seeds: np.ndarray, seed_cls: np.ndarray,
+                s: np.ndarray) -> tuple[list[RobotObs], int]:
+        if len(seeds) == 0:
+            return [], 0
+        lay = self.layout
+        r = len(seeds)
+        # The marker lies within 7.2 cm of its team patch's centre (lever/2 + half-diagonal).
+        half = int(math.ceil(float(s.max()) * (0.5 * self._lever_cm + lay.half * math.sqrt(2))
+                             + 1.5))
+        col, uu, vv, rid, inside, n = self._windows(bgr, seeds, half)
+        cls, partner, edge, alpha = self._unmix(col, rid, inside, r, n)
+        # Per-window arrays (R, P): reductions along the last axis are plain sums.
+        shape = (r, n * n)
+        cls, partner, edge, alpha = (x.reshape(shape) for x in (cls, partner, edge, alpha))
+        uu, vv = uu.reshape(shape), vv.reshape(shape)
+        team_w = self._weight(cls, partner, edge, alpha, seed_cls[:, None])
+        id_ws = [self._weight(cls, partner, edge, alpha, k) for k in self.colors.id_ids]
+        id_all = sum(id_ws[1:], id_ws[0])
+        sp = s[:, None].astype(np.float32)
+
+        def centroid(w):
+            m0 = w.sum(1)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                return np.c_[(w * uu).sum(1) / m0, (w * vv).sum(1) / m0], m0
+
+        # 0: the team patch's core around the seed, then the ID colour around that.
+        du, dv = uu - seeds[:, :1], vv - seeds[:, 1:]
+        t, _ = centroid(team_w * ((du * du + dv * dv) < (2.2 * sp) ** 2))
+        du, dv = uu - t[:, :1], vv - t[:, 1:]
+        f, _ = centroid(id_all * ((du * du + dv * dv) < ((self._lever_cm + lay.half * 0.9)
+                                                          * sp) ** 2))
+        # 1: oriented masks of the patches in that pose (they keep touching robots apart).
+        axis = f - t
+        ax = axis / np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-9)
+        c = t + (f - t) * (-self._a_team / self._lever_cm)
+        du, dv = uu - c[:, :1], vv - c[:, 1:]
+        axu, axv = ax[:, :1], ax[:, 1:]
+        a = (du * axu + dv * axv) / sp
+        b = (du * axv - dv * axu) / sp  # along the robot's left, as seen in the image
+        grow = 0.8 / sp  # a pixel's reach, in cm
+        a0, a1, b0, b1 = self._team_rect
+        fa0, fa1, _, _ = self._front_rect
+        in_b = (b >= b0 - grow) & (b <= b1 + grow)
+        team_mask = in_b & (a >= a0 - grow) & (a <= a1 + grow)
+        front_mask = in_b & (a >= fa0 - grow) & (a <= fa1 + grow)
+        t, team_area = centroid(team_w * team_mask)
+        f, id_area = centroid(id_all * front_mask)
+        # Votes: each ID colour's weight inside the left and the right square.
+        left = front_mask & (b > 0)
+        right = front_mask & ~left
+        votes_l = np.stack([(w * left).sum(1) for w in id_ws], 1)
+        votes_r = np.stack([(w * right).sum(1) for w in id_ws], 1)
+        lever_px = np.linalg.norm(f - t, axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            purity = np.minimum(votes_l.max(1) / votes_l.sum(1), votes_r.max(1) / votes_r.sum(1))
+            team_ratio = team_area / (self._team_area_cm2 * s * s)
+            id_ratio = id_area / (self._id_area_cm2 * s * s)
+            lever_ratio = lever_px / (self._lever_cm * s)
+            conf = np.minimum.reduce([purity, 1 - np.abs(lever_ratio - 1),
+                                      np.minimum(team_ratio, 1 / team_ratio),
+                                      np.minimum(id_ratio, 1 / id_ratio)])
+        lo, hi = self.cfg.min_patch_fraction, self.cfg.max_patch_fraction
+        ok = (np.isfinite(conf) & (team_ratio >= lo) & (team_ratio <= hi) & (id_ratio >= lo)
+              & (id_ratio <= hi) & (conf >= self.cfg.min_confidence))
+        centre = t + (f - t) * (-self._a_team / self._lever_cm)
+        ids = np.argmax(votes_l, 1) * len(id_ws) + np.argmax(votes_r, 1)
+        out: list[RobotObs] = []
+        keys: dict[tuple[str, int], int] = {}
+        tl, fl, cl, confl = t.tolist(), f.tolist(), centre.tolist(), conf.tolist()
+        for i in np.flatnonzero(ok).tolist():
+            key = (lay.team_colors[seed_cls[i] - 1], int(ids[i]))
+            keys[key] = keys.get(key, 0) + 1
+            out.append(RobotObs(key[0], key[1], tuple(tl[i]), tuple(fl[i]), tuple(cl[i]),
+                                confl[i]))
+        # The same pattern twice: which one is real would be a guess, so neither is published.
+        kept = [o for o in out if keys[(o.team, o.id)] == 1]
+        return kept, r - len(kept)
+
+    # --- ball ----------------------------------------------------------------------------
+
+    def _ball(self, bgr: np.ndarray, cands: list, robots: list[RobotObs]) -> BallObs | None:
+        if not cands:
+            return None
+        pts = np.array([[c[0], c[1]] for c in cands])
+        s = self._px_per_cm(pts, np.zeros(0))
+        r_px = self.ball_r_cm * s
+        # A coarse blob far from the ball's size is not worth a look at full resolution.
+        area0 = np.array([c[2] for c in cands]) / (math.pi * r_px ** 2)
+        keep = (area0 > 0.3 * self.cfg.ball_min_fraction) & (area0 < 2 * self.cfg.ball_max_fraction)
+        if not keep.any():
+            return None
+        pts, s, r_px = pts[keep], s[keep], r_px[keep]
+        half = int(math.ceil(float(r_px.max()) * 1.6 + 2))
+        col, uu, vv, rid, inside, n = self._windows(bgr, pts, half)
+        m = len(pts)
+        cls, partner, edge, alpha = self._unmix(col, rid, inside, m, n)
+        shape = (m, n * n)
+        w = self._weight(cls, partner, edge, alpha, self.colors.ball_id).reshape(shape)
+        uu, vv = uu.reshape(shape), vv.reshape(shape)
+        du, dv = uu - pts[:, :1], vv - pts[:, 1:]
+        w = w * ((du * du + dv * dv) < (1.5 * r_px[:, None]) ** 2)
+        area = w.sum(1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cu = (w * uu).sum(1) / area
+            cv_ = (w * vv).sum(1) / area
+            eu, ev = uu - cu[:, None], vv - cv_[:, None]
+            suu = (w * eu * eu).sum(1) / area
+            svv = (w * ev * ev).sum(1) / area
+            suv = (w * eu * ev).sum(1) / area
+        # Roundness: the ratio of the second moments' eigenvalues (a seam is long and thin).
+        tr, det = suu + svv, suu * svv - suv * suv
+        disc = np.sqrt(np.maximum(tr * tr / 4 - det, 0))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            roundness = (tr / 2 - disc) / (tr / 2 + disc)
+            ratio = area / (math.pi * r_px ** 2)
+        robot_c = np.array([o.centre_px for o in robots]).reshape(-1, 2)
+        robot_s = self._px_per_cm(robot_c, np.zeros(0)) if len(robots) else np.zeros(0)
+        best, best_score = None, 0.0
+        for i in range(m):
+            if not (np.isfinite(cu[i]) and self.cfg.ball_min_fraction <= ratio[i]
+                    <= self.cfg.ball_max_fraction and roundness[i] >= 0.35):
+                continue
+            c = np.array([cu[i], cv_[i]])
+            # Orange on a robot's top is a misread marker, not the ball.
+            if len(robot_c) and np.any(np.linalg.norm(robot_c - c, axis=1)
+                                       < self.layout.half * robot_s):
+                continue
+            score = min(ratio[i], 1 / ratio[i]) * min(1.0, roundness[i] / 0.7)
+            if self._last_ball is not None:
+                jump_cm = float(np.linalg.norm(c - self._last_ball)) / max(s[i], 1e-9)
+                score *= 1.0 / (1.0 + jump_cm / 50.0)
+            if score > best_score:
+                best, best_score = i, score
+        if best is None:
+            return None
+        self._last_ball = np.array([cu[best], cv_[best]])
+        return BallObs((float(cu[best]), float(cv_[best])), float(min(1.0, best_score)))

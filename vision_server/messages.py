@@ -1,0 +1,37 @@
+"""The frame message: one JSON object per frame, the same over Zenoh, `run --print` and the
+tests (its JSON Schema ships in vision_server/schemas/frame.schema.json)."""
+
+from __future__ import annotations
+
+import json
+import time
+
+from vision_server.frame import FrameResult
+
+SCHEMA_VERSION = 1
+
+
+def _r(v: float | None, nd: int = 3) -> float | None:
+    return None if v is None else round(float(v), nd)
+
+
+def frame_message(res: FrameResult, camera: str = "", t_sent_s: float | None = None) -> dict:
+    b = res.ball
+    return {
+        "schema": SCHEMA_VERSION,
+        "frame": res.frame,
+        "t_capture": round(res.t_capture_s, 6),
+        "t_sent": round(time.time() if t_sent_s is None else t_sent_s, 6),
+        "camera": camera,
+        "model": res.model_version,
+        "ball": None if b is None else {
+            "x": _r(b.x_cm), "y": _r(b.y_cm), "px": _r(b.px, 2), "py": _r(b.py, 2),
+            "confidence": _r(b.confidence)},
+        "robots": [{"team": r.team, "id": r.id, "x": _r(r.x_cm), "y": _r(r.y_cm),
+                    "theta": _r(r.theta_rad, 4), "px": _r(r.px, 2), "py": _r(r.py, 2),
+                    "confidence": _r(r.confidence)} for r in res.robots],
+    }
+
+
+def encode(msg: dict) -> bytes:
+    return json.dumps(msg, separators=(",", ":")).encode()

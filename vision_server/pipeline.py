@@ -1,0 +1,173 @@
+"""The frame pipeline: detect (pixels), then map (field centimetres) with the ONNX model, each
+stage timed; a stage that fails on a frame is counted and logged at a limited rate, and the
+result carries what the other stages produced.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+
+import numpy as np
+
+from vision_server.config import Config
+from vision_server.detect import Detections, Detector, ScaleMap
+from vision_server.detect.colors import ColorTable
+from vision_server.frame import Ball, Frame, FrameResult, Robot
+from vision_server.markers import MarkerLayout
+
+log = logging.getLogger(__name__)
+
+
+class RateLimitedLog:
+    """At most one message per `period_s` per key, with the count of those suppressed."""
+
+    def __init__(self, period_s: float = 5.0) -> None:
+        self.period_s = period_s
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def __call__(self, key: str, level: int, msg: str, *args) -> None:
+        now = time.monotonic()
+        if now - self._last.get(key, -math.inf) >= self.period_s:
+            n = self._suppressed.pop(key, 0)
+            suffix = f" ({n} more since the last report)" if n else ""
+            log.log(level, msg + suffix, *args)
+            self._last[key] = now
+        else:
+            self._suppressed[key] = self._suppressed.get(key, 0) + 1
+
+
+def field_polygon(cfg: Config) -> np.ndarray:
+    if cfg.field.mask_cm:
+        return np.asarray(cfg.field.mask_cm, float)
+    hx = cfg.field.length_cm / 2 + cfg.field.mask_margin_cm
+    hy = cfg.field.width_cm / 2 + cfg.field.mask_margin_cm
+    return np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]], float)
+
+
+def points_in_polygon(poly: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Even-odd test for each point (any simple polygon)."""
+    pts = np.asarray(pts, float).reshape(-1, 2)
+    x, y = pts[:, 0:1], pts[:, 1:2]
+    a, b = poly, np.roll(poly, -1, axis=0)
+    cond = (a[None, :, 1] > y) != (b[None, :, 1] > y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xint = a[None, :, 0] + (y - a[None, :, 1]) * (b[None, :, 0] - a[None, :, 0]) / (
+            b[None, :, 1] - a[None, :, 1])
+    return (cond & (x < xint)).sum(axis=1) % 2 == 1
+
+
+class Pipeline:
+    """Frames to results. `set_mapper_` swaps the model: frame-loop thread only."""
+
+    def __init__(self, cfg: Config, mapper=None, version: str = "") -> None:
+        self.cfg = cfg
+        self.layout = MarkerLayout.from_config(cfg.markers)
+        self.colors = ColorTable.build(cfg.colors, self.layout)
+        self.mask = field_polygon(cfg)
+        self.robot_z_cm = cfg.markers.robot_height_cm
+        self.ball_z_cm = cfg.markers.ball_diameter_cm / 2
+        self.errors = 0
+        self._rlog = RateLimitedLog()
+        self.mapper = None
+        self.version = ""
+        self.detector: Detector | None = None
+        self._image_size: tuple[int, int] | None = None
+        self.set_mapper_(mapper, version)
+
+    def set_mapper_(self, mapper, version: str = "") -> None:
+        """Use another model from the next frame on (frame-loop thread only)."""
+        self.mapper = mapper
+        self.version = version if mapper is not None else ""
+        self._image_size = None  # rebuild the detector's scale map for the new model
+
+    def reconfigure_(self, cfg: Config) -> None:
+        """New colour thresholds and marker settings (SIGHUP), from the next frame on."""
+        self.cfg = cfg
+        self.layout = MarkerLayout.from_config(cfg.markers)
+        self.colors = ColorTable.build(cfg.colors, self.layout)
+        self.mask = field_polygon(cfg)
+        self.robot_z_cm = cfg.markers.robot_height_cm
+        self.ball_z_cm = cfg.markers.ball_diameter_cm / 2
+        self._image_size = None
+
+    def _detector_for(self, size: tuple[int, int]) -> Detector:
+        if self.detector is None or self._image_size != size:
+            scale = ScaleMap(size, self.mapper, self.robot_z_cm)
+            self.detector = Detector(self.colors, self.layout, self.cfg.detect,
+                                     self.cfg.markers.ball_diameter_cm, scale)
+            self._image_size = size
+        return self.detector
+
+    def process(self, frame: Frame) -> FrameResult:
+        t0 = time.perf_counter()
+        res = FrameResult(frame.index, frame.t_capture_s, frame.t_mono_s,
+                          model_version=self.version)
+        try:
+            det = self._detector_for(frame.size).detect(frame.bgr)
+        except Exception as e:  # noqa: BLE001 - one bad frame must not stop the loop
+            self.errors += 1
+            res.error = f"detect: {type(e).__name__}: {e}"
+            self._rlog("detect", logging.ERROR, "detection failed on frame %d: %s", frame.index,
+                       e)
+            res.times.total_s = time.perf_counter() - t0
+            return res
+        t1 = time.perf_counter()
+        res.times.detect_s = t1 - t0
+        try:
+            self._map(det, res)
+        except Exception as e:  # noqa: BLE001
+            self.errors += 1
+            res.error = f"map: {type(e).__name__}: {e}"
+            self._rlog("map", logging.ERROR, "mapping failed on frame %d: %s", frame.index, e)
+            self._pixels_only(det, res)
+        t2 = time.perf_counter()
+        res.times.map_s = t2 - t1
+        res.times.total_s = t2 - t0
+        res.dropped_patterns = det.dropped
+        return res
+
+    def _pixels_only(self, det: Detections, res: FrameResult) -> None:
+        res.robots = [Robot(o.team, o.id, None, None, None, o.centre_px[0], o.centre_px[1],
+                            o.confidence) for o in det.robots]
+        b = det.ball
+        res.ball = Ball(None, None, b.px[0], b.px[1], b.confidence) if b else None
+
+    def _map(self, det: Detections, res: FrameResult) -> None:
+        if self.mapper is None:
+            self._pixels_only(det, res)
+            return
+        n = len(det.robots)
+        pts = [o.centre_px for o in det.robots] + [o.rear_px for o in det.robots] + \
+              [o.front_px for o in det.robots]
+        z = [self.robot_z_cm] * (3 * n)
+        if det.ball is not None:
+            pts.append(det.ball.px)
+            z.append(self.ball_z_cm)
+        if not pts:
+            return
+        px = np.asarray(pts, float)
+        # All of a frame's points in one run of the model, then down from their heights.
+        field = self.mapper(px, np.asarray(z))
+        valid = self.mapper.valid(px) if hasattr(self.mapper, "valid") else np.ones(len(px),
+                                                                                    bool)
+        inside = points_in_polygon(self.mask, field) & valid & np.isfinite(field).all(axis=1)
+        robots = []
+        for i, o in enumerate(det.robots):
+            c, r_, f_ = field[i], field[n + i], field[2 * n + i]
+            if not inside[i]:
+                res.outside_mask += 1
+                continue
+            theta = math.atan2(f_[1] - r_[1], f_[0] - r_[0])
+            robots.append(Robot(o.team, o.id, float(c[0]), float(c[1]), theta, o.centre_px[0],
+                                o.centre_px[1], o.confidence))
+        res.robots = robots
+        if det.ball is not None:
+            if inside[-1]:
+                b = field[-1]
+                res.ball = Ball(float(b[0]), float(b[1]), det.ball.px[0], det.ball.px[1],
+                                det.ball.confidence)
+            else:
+                res.outside_mask += 1
