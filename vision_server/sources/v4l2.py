@@ -65,7 +65,7 @@ class V4L2Source:
 
     def _apply_settings(self) -> None:
         self.refused = {}
-        for name, prop, value in self._settings():
+        for _, prop, value in self._settings():
             self._cap.set(prop, value)
         for name, prop, value in self._settings():
             got = float(self._cap.get(prop))
