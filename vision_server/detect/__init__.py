@@ -209,11 +209,10 @@ class Detector:
         return col, uu.ravel().astype(np.float32), vv.ravel().astype(np.float32), rid, inside, n
 
     def _unmix(self, col: np.ndarray, rid: np.ndarray, inside: np.ndarray, n_win: int, n: int):
-        """Each pixel's class, its neighbour class and the share alpha of its own class:
-        boundary pixels are split between their class and the first differing 4-neighbour's
-        by projecting their colour onto the line between the two classes' colours, measured
-        on the window's pure pixels (a per-robot colour model: lighting and compression
-        shift colours away from the configured ones)."""
+        """Each pixel as a blend of two classes (c1, c2, whether they differ, the share alpha
+        of c1), by projecting its colour onto the line between the two classes' colours, as
+        measured on the window's pure pixels (a per-robot colour model: lighting and
+        compression shift colours away from the configured ones)."""
         k = self.n_classes
         cls = (self.colors.classify(col) & ~np.uint8(SEED_BIT)).astype(np.int32)
         cls[~inside] = 0
@@ -242,33 +241,37 @@ class Detector:
         # background (the carpet's colour there), not black.
         bg = self.colors.background_id
         mu[np.arange(n_win) * k] = mu[np.arange(n_win) * k + bg]
-        # The partner: of the differing 4-neighbours' classes, the one whose blend with this
-        # pixel's class explains its colour best (least residual off the line between them).
-        mu_h = mu[idx]
-        colf_h = colf - mu_h
-        best_res = np.full(len(cls), np.inf, np.float32)
-        partner = cls.copy()
-        alpha = np.ones(len(cls), np.float32)
+        # Each pixel is a blend of two classes: its own and a differing 4-neighbour's, or the
+        # classes on either side of it (a yellow-cyan seam can read as a third colour, light
+        # green). Of these pairs, the one that explains its colour best (least residual off
+        # the line between the two colours) is taken, with the share alpha of the first.
         base = rid * k
-        for nb in nbrs:
-            d = mu_h - mu[base + nb]  # own colour minus the neighbour's
+        up_, down_, lt_, rt_ = nbrs
+        pairs = [(cls, nb) for nb in nbrs] + [(up_, down_), (lt_, rt_)]
+        best_res = np.full(len(cls), np.inf, np.float32)
+        c1, c2 = cls.copy(), cls.copy()
+        alpha = np.ones(len(cls), np.float32)
+        for a_cls, b_cls in pairs:
+            mu_a = mu[base + a_cls]
+            d = mu_a - mu[base + b_cls]
             dd = np.maximum(np.einsum("ij,ij->i", d, d), 1e-3)
-            # colour = mu_n + a (mu_h - mu_n)  <=>  colour - mu_h = (a - 1) d
-            a = 1.0 + np.einsum("ij,ij->i", colf_h, d) / dd
-            np.clip(a, 0.0, 1.0, out=a)
-            res = colf_h - (a - 1.0)[:, None] * d
+            off = colf - mu_a
+            # colour = mu_b + t (mu_a - mu_b)  <=>  colour - mu_a = (t - 1) d
+            t = 1.0 + np.einsum("ij,ij->i", off, d) / dd
+            np.clip(t, 0.0, 1.0, out=t)
+            res = off - (t - 1.0)[:, None] * d
             res = np.einsum("ij,ij->i", res, res)
-            better = (nb != cls) & (res < best_res)
+            better = (a_cls != b_cls) & (res < best_res)
             best_res = np.where(better, res, best_res)
-            partner = np.where(better, nb, partner)
-            alpha = np.where(better, a, alpha)
-        edge = partner != cls
-        return cls, partner, edge, alpha
+            c1 = np.where(better, a_cls, c1)
+            c2 = np.where(better, b_cls, c2)
+            alpha = np.where(better, t, alpha)
+        return c1, c2, c2 != c1, alpha
 
     @staticmethod
-    def _weight(cls, partner, edge, alpha, k) -> np.ndarray:
+    def _weight(c1, c2, edge, alpha, k) -> np.ndarray:
         """The share of each pixel covered by class k (k a scalar or per-pixel array)."""
-        return alpha * (cls == k) + (1.0 - alpha) * ((partner == k) & edge)
+        return alpha * (c1 == k) + (1.0 - alpha) * ((c2 == k) & edge)
 
     def _robots(self, bgr: np.ndarray, seeds: np.ndarray, seed_cls: np.ndarray,
                 s: np.ndarray) -> tuple[list[RobotObs], int]:

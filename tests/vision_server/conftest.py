@@ -1,0 +1,68 @@
+"""Shared bench: a simulated camera, a model fitted from its rendered chessboard (camera
+height given, as a user who measured it would), and a pipeline running that model in ONNX."""
+
+import functools
+
+import numpy as np
+import pytest
+
+from calib import setups
+from calib.board import BoardSpec, Correspondences, detect_corners
+from calib.mappers import fit_mapper
+from calib.onnx_io import OnnxMapper, to_onnx
+from vision_server.config import Config, with_overrides
+from vision_server.pipeline import Pipeline
+from vision_server.sim import SimWorld
+from vision_server.startup import _image_angle_of_x
+
+
+@functools.lru_cache(maxsize=8)
+def fitted_model(camera: str, kind: str = "hybrid") -> bytes:
+    cam = setups.preset(camera)
+    world = SimWorld(Config(), cam)
+    spec = BoardSpec()
+    px = detect_corners(world.board_image(spec), spec, x_direction_deg=_image_angle_of_x(cam))
+    ring = Correspondences(spec, px, (cam.width_px, cam.height_px), 1, 0.0).ring
+    m = fit_mapper(kind, px, spec.corners_cm(), image_size=(cam.width_px, cam.height_px),
+                   camera_height_cm=cam.center_cm[2], ring=ring)
+    return to_onnx(m, version="test").SerializeToString()
+
+
+@pytest.fixture
+def bench():
+    """(world, pipeline) for a camera preset and config overrides."""
+    def make(camera="default", overrides=None, scene=None):
+        cfg = with_overrides(Config(), overrides or {})
+        world = SimWorld(cfg, setups.preset(camera), scene)
+        mapper = OnnxMapper(fitted_model(camera), name=camera)
+        return world, Pipeline(cfg, mapper, "test")
+    return make
+
+
+def run_frames(world, pipeline, indices, effects=None, encode=None):
+    """Results and truths for frames `indices` (optionally re-encoded, e.g. as JPEG)."""
+    from vision_server.frame import Frame
+
+    out = []
+    for i in indices:
+        img = world.frame(i, effects)
+        if encode is not None:
+            img = encode(img)
+        res = pipeline.process(Frame(i, float(i), img))
+        out.append((res, world.truth(i)))
+    return out
+
+
+def jpeg(quality=80, chroma_half=True):
+    import cv2
+
+    def enc(img):
+        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality,
+                                             cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
+                                             cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420 if chroma_half
+                                             else cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444])
+        return cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    return enc
+
+
+__all__ = ["fitted_model", "run_frames", "jpeg", "np"]
