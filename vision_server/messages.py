@@ -35,3 +35,11 @@ def frame_message(res: FrameResult, camera: str = "", t_sent_s: float | None = N
 
 def encode(msg: dict) -> bytes:
     return json.dumps(msg, separators=(",", ":")).encode()
+
+
+def schema(name: str) -> dict:
+    """The JSON Schema shipped with the package: "frame" or "status"."""
+    from importlib import resources
+
+    return json.loads(resources.files("vision_server").joinpath(
+        f"schemas/{name}.schema.json").read_text(encoding="utf-8"))

@@ -34,16 +34,63 @@ class Service:
         sinks = []
         if print_frames:
             sinks.append(PrintSink(cfg.camera.name))
+        if cfg.serial.port:
+            from vision_server.sinks.serial import SerialSink
+
+            sinks.append(SerialSink(cfg.serial, getattr(self.source, "fps", 60.0)))
         self.daemon = Daemon(cfg, self.source, self.pipeline, sinks, max_frames)
         self.daemon.notes["model"] = how
+        self.session = None
+        self.control = None
+        self.relearn = None
+        if cfg.zenoh.enabled:
+            self._open_zenoh()
         self._stop = threading.Event()
         self._reload = threading.Event()
 
+    def _open_zenoh(self) -> None:
+        from vision_server.control import Control
+        from vision_server.relearn import Relearn
+        from vision_server.sinks.zenoh import ZenohSink, open_session
+
+        try:
+            self.session = open_session(self.cfg.zenoh)
+        except Exception as e:  # noqa: BLE001 - zenoh reports bad endpoints as ZError
+            raise ConfigError(self.config_file, "zenoh", f"cannot open a Zenoh session: {e}"
+                              ) from None
+        prefix = self.cfg.prefix
+        self.daemon.sinks.append(ZenohSink(self.cfg.zenoh, prefix, self.cfg.camera.name,
+                                           self.daemon.status, self.cfg.status.period_s,
+                                           session=self.session))
+        self.relearn = Relearn(self.cfg, self.daemon, self.store)
+        self.control = Control(self.session, prefix, self.daemon, self.snapshot_png,
+                               self.relearn, self.cfg.control.token,
+                               self.cfg.control.max_payload_bytes)
+
+    def snapshot_png(self) -> bytes:
+        """The newest frame annotated (taken in the loop thread, drawn here)."""
+        from vision_server.snapshot import annotate, png
+
+        frame, res = self.daemon.submit(lambda d: (d.last_frame, d.last_result)).result(5)
+        if frame is None:
+            raise RuntimeError("no frame yet")
+        return png(annotate(frame.bgr, res, self.pipeline))
+
     def start(self) -> None:
         self.daemon.start()
+        if self.control is not None:
+            self.control.start()
+        if self.relearn is not None:
+            self.relearn.start()
 
     def stop(self) -> None:
+        if self.control is not None:
+            self.control.stop()
+        if self.relearn is not None:
+            self.relearn.stop()
         self.daemon.stop()
+        if self.session is not None:
+            self.session.close()
 
     def reload_(self) -> None:
         """SIGHUP: new colour thresholds and marker settings, without a restart."""

@@ -205,7 +205,7 @@ def test_v4l2_reconnects_with_backoff():
     waits = []
     for _ in range(50):  # bounded: the fake clock advances 5 ms per tick
         now[0] += 0.005
-        f = src.read(0.001)
+        src.read(0.001)
         if src.state == "open":
             waits.append(now[0])
             break

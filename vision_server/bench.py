@@ -1,0 +1,212 @@
+"""`vision-server bench`: the pipeline's time per frame against one BGR-to-HSV conversion of the
+same frame, measured in the same run on one core (these machines are shared and noisy, so only
+the ratio is quoted); `--latency`: capture-to-receipt latency at a Zenoh subscriber in another
+process on loopback."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import socket
+import statistics
+import time
+
+import cv2
+import numpy as np
+
+from calib import setups
+from vision_server.config import Config, ZenohConfig
+from vision_server.frame import Frame
+
+RESOLUTIONS = (("640x480", "default"), ("1280x1024", "1280x1024"), ("1920x1080", "1920x1080"))
+
+
+def _median_time(fn, repeats: int) -> float:
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts)
+
+
+def _model_for(camera: str, cfg: Config) -> bytes:
+    from calib.board import BoardSpec, Correspondences, detect_corners
+    from calib.mappers import fit_mapper
+    from calib.onnx_io import to_onnx
+    from vision_server.sim import SimWorld
+    from vision_server.startup import _image_angle_of_x
+
+    cam = setups.preset(camera)
+    world = SimWorld(cfg, cam)
+    spec = BoardSpec()
+    px = detect_corners(world.board_image(spec), spec, x_direction_deg=_image_angle_of_x(cam))
+    ring = Correspondences(spec, px, (cam.width_px, cam.height_px), 1, 0.0).ring
+    m = fit_mapper("hybrid", px, spec.corners_cm(), image_size=(cam.width_px, cam.height_px),
+                   camera_height_cm=cam.center_cm[2], ring=ring)
+    return to_onnx(m, version="bench").SerializeToString()
+
+
+def run_pipeline_bench(frames: int = 20, repeats: int = 5, resolutions=RESOLUTIONS,
+                       progress=None) -> dict:
+    """Per resolution: scenes of 11 robots and a ball, the model fitted from the camera's own
+    board; per-stage and total time per frame, frames per second, and the ratio of the total to
+    one cvtColor(BGR2HSV) of the same frame."""
+    from calib.onnx_io import OnnxMapper
+    from vision_server.pipeline import Pipeline
+    from vision_server.sim import SimWorld
+
+    cv2.setNumThreads(1)  # one core: the comparison is of work, not of parallelism
+    cfg = Config()
+    rows = []
+    for label, camera in resolutions:
+        world = SimWorld(cfg, setups.preset(camera))
+        mapper = OnnxMapper(_model_for(camera, cfg))
+        pipe = Pipeline(cfg, mapper, "bench")
+        imgs = [world.frame(i * 7) for i in range(frames)]
+        det, mp, tot, hsv = [], [], [], []
+        for i, img in enumerate(imgs):
+            f = Frame(i, 0.0, img)
+            pipe.process(f)  # warm: the scale map and buffers
+            best = None
+            for _ in range(repeats):
+                r = pipe.process(f)
+                if best is None or r.times.total_s < best.times.total_s:
+                    best = r
+            det.append(best.times.detect_s)
+            mp.append(best.times.map_s)
+            tot.append(best.times.total_s)
+            hsv.append(min(_median_time(lambda img=img: cv2.cvtColor(img, cv2.COLOR_BGR2HSV), 3)
+                           for _ in range(repeats)))
+        row = {"resolution": label, "robots": len(world.truth(0)["robots"]),
+               "detect_ms": 1e3 * statistics.median(det), "map_ms": 1e3 * statistics.median(mp),
+               "total_ms": 1e3 * statistics.median(tot), "hsv_ms": 1e3 * statistics.median(hsv)}
+        row["fps"] = 1e3 / row["total_ms"]
+        row["ratio_to_hsv"] = row["total_ms"] / row["hsv_ms"]
+        rows.append(row)
+        if progress:
+            progress(f"{label}: {row['total_ms']:.2f} ms per frame, "
+                     f"{row['ratio_to_hsv']:.2f} x HSV")
+    return {"threads": 1, "frames": frames, "rows": rows}
+
+
+def format_pipeline(res: dict) -> str:
+    lines = ["vision-server bench: pipeline (detect + map, decode excluded), one core, median of "
+             f"{res['frames']} frames of 11 robots and a ball", "",
+             f"{'resolution':>11s} {'detect ms':>10s} {'map ms':>8s} {'total ms':>9s} "
+             f"{'fps':>7s} {'BGR2HSV ms':>11s} {'total / HSV':>12s}"]
+    for r in res["rows"]:
+        lines.append(f"{r['resolution']:>11s} {r['detect_ms']:10.3f} {r['map_ms']:8.3f} "
+                     f"{r['total_ms']:9.3f} {r['fps']:7.0f} {r['hsv_ms']:11.3f} "
+                     f"{r['ratio_to_hsv']:12.2f}")
+    return "\n".join(lines)
+
+
+# --- latency ----------------------------------------------------------------------------------
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _subscriber(endpoint: str, key: str, n: int, ready, out) -> None:
+    """In another process: receive frames, note capture-to-receipt latency."""
+    from vision_server.client import client_session
+
+    s = client_session(endpoint)
+    lat: list[float] = []
+    done = multiprocessing.Event()
+
+    def on_sample(sample):
+        now = time.time()
+        msg = json.loads(sample.payload.to_bytes())
+        if msg["frame"] >= 0:
+            lat.append((now - msg["t_capture"]) * 1e3)
+        if len(lat) >= n:
+            done.set()
+
+    sub = s.declare_subscriber(key, on_sample)
+    ready.set()
+    done.wait(60)
+    sub.undeclare()
+    s.close()
+    out.put(lat)
+
+
+def run_latency_bench(frames: int = 1200, fps: float = 120.0, progress=None) -> dict:
+    """The daemon's path from a captured frame to a subscriber in another process on loopback:
+    a replay paced at `fps` through the real pipeline and Zenoh sink."""
+    from calib.onnx_io import OnnxMapper
+    from vision_server.daemon import Daemon
+    from vision_server.pipeline import Pipeline
+    from vision_server.sim import SimWorld
+    from vision_server.sinks.zenoh import ZenohSink
+
+    cfg = Config()
+    world = SimWorld(cfg, setups.preset("default"))
+    imgs = [world.frame(i * 3) for i in range(60)]
+    port = free_port()
+    zc = ZenohConfig(listen=[f"tcp/127.0.0.1:{port}"], connect=[], multicast_scouting=False)
+    ctx = multiprocessing.get_context("spawn")
+    ready, out = ctx.Event(), ctx.Queue()
+    pipe = Pipeline(cfg, OnnxMapper(_model_for("default", cfg)), "bench")
+    sink = ZenohSink(zc, "bench/vision", "")
+    sink.start()
+    proc = ctx.Process(target=_subscriber, args=(f"tcp/127.0.0.1:{port}", "bench/vision/frame",
+                                                 frames, ready, out), daemon=True)
+    proc.start()
+    ready.wait(30)
+    time.sleep(1.0)
+
+    class Paced:
+        name, state = "bench", "open"
+
+        def __init__(self):
+            self.i, self.fps = 0, fps
+            self.t_next = time.monotonic()
+
+        def open(self):
+            pass
+
+        def read(self, timeout_s):
+            if self.i >= frames + 20:
+                self.state = "ended"
+                return None
+            now = time.monotonic()
+            if self.t_next > now:
+                time.sleep(self.t_next - now)
+            self.t_next += 1.0 / fps
+            f = Frame(self.i, time.time(), imgs[self.i % len(imgs)])
+            self.i += 1
+            return f
+
+        def close(self):
+            pass
+
+    d = Daemon(cfg, Paced(), pipe, [sink])
+    d.start()
+    d.wait(frames / fps * 3 + 30)
+    try:
+        lat = out.get(timeout=30)
+    finally:
+        d.stop()
+        proc.join(5)
+    a = np.array(lat)
+    st = d.status()
+    res = {"fps": fps, "frames": len(a), "p50_ms": float(np.percentile(a, 50)),
+           "p90_ms": float(np.percentile(a, 90)), "p99_ms": float(np.percentile(a, 99)),
+           "max_ms": float(a.max()), "pipeline_ms": st["stages_ms"]["total"],
+           "dropped": st["frames_dropped"]}
+    if progress:
+        progress(json.dumps(res))
+    return res
+
+
+def format_latency(r: dict) -> str:
+    return ("vision-server bench --latency: capture to receipt at a Zenoh subscriber in another "
+            f"process, loopback, {r['fps']:.0f} frames/s, {r['frames']} frames\n\n"
+            f"{'p50 ms':>8s} {'p90 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} {'pipeline ms':>12s} "
+            f"{'dropped':>8s}\n"
+            f"{r['p50_ms']:8.3f} {r['p90_ms']:8.3f} {r['p99_ms']:8.3f} {r['max_ms']:8.3f} "
+            f"{r['pipeline_ms']:12.3f} {r['dropped']:8d}")
