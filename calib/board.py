@@ -255,12 +255,19 @@ def detect_corners(image: np.ndarray, spec: BoardSpec, x_direction_deg: float = 
     gray = _gray(image)
     grid = _find(gray, (spec.cols, spec.rows), larger=False)
     if grid is None:
-        # Find whatever board is there, to say what is wrong with it.
-        grid = _find(gray, (3, 3), larger=True)
+        # Find whatever board is there, to say what is wrong with it: the largest grid that
+        # grows from a few seed sizes (with noise, growth from one seed can stop early).
+        grids = [g for p in ((3, 3), (5, 5), (7, 7)) if (g := _find(gray, p, larger=True))
+                 is not None]
+        grid = max(grids, key=lambda g: g.shape[0] * g.shape[1]) if grids else None
         if grid is None:
             raise BoardNotFoundError(f"{name}: no chessboard found (expected {spec.size_text} "
                                      "inner corners)")
         found = f"{grid.shape[1]} x {grid.shape[0]}"
+        if grid.shape[0] * grid.shape[1] < max(12, 0.15 * spec.n_corners):
+            # A few X-junctions (a robot's marker, crossing lines) are not a board.
+            raise BoardNotFoundError(f"{name}: no chessboard found (expected {spec.size_text} "
+                                     f"inner corners; only a {found} chessboard-like pattern)")
         dims = sorted(grid.shape[:2])
         want = sorted((spec.rows, spec.cols))
         if dims == want:

@@ -190,7 +190,7 @@ class CalibrationConfig:
     frames: int = _opt(5, "frames averaged per relearn capture", lo=1, hi=100)
     max_heldout_error_cm: float = _opt(0.5, "a new model must be better than this on held-out "
                                        "corners", lo=0.001, hi=100)
-    min_coverage: float = _opt(0.3, "share of the image the board's corners must span", lo=0,
+    min_coverage: float = _opt(0.15, "share of the image the board's corners must span", lo=0,
                                hi=1)
     seed: int = _opt(0, "seed of the network's initialisations", lo=0)
 

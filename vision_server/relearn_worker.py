@@ -20,8 +20,12 @@ def warm() -> int:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     import cv2  # noqa: F401 - loaded here so the first relearn does not pay for it
 
-    px = np.array([[0, 0], [10, 0], [0, 10], [10, 10], [5, 5]], float)
-    fit_mapper("homography", px, px, image_size=(16, 16), camera_height_cm=100.0)
+    g = np.stack(np.meshgrid(np.arange(7.0), np.arange(6.0)), -1).reshape(-1, 2)
+    try:
+        fit_mapper("homography", g * 10 + 5, g * 10, image_size=(80, 70),
+                   camera_height_cm=100.0)
+    except CalibError:
+        pass  # warming up only; a real fit reports its own errors
     return os.getpid()
 
 
