@@ -58,6 +58,9 @@ _PRESETS = {
     # in the pinhole model over the board's angles (up to 52 degrees off axis).
     "fisheye": lambda: Camera.overhead(f_px=190, height_cm=100, model="fisheye",
                                        dist=(-0.05, 0.02, 0.0, 0.0)),
+    # A moderate fisheye at 1.5 m.
+    "fisheye-mild": lambda: Camera.overhead(f_px=255, height_cm=150, model="fisheye",
+                                            dist=(0.02, -0.01, 0.0, 0.0)),
     # Moustache (barrel in the middle, pincushion at the rim, a rational term) with the
     # decentring and thin-prism terms of a cheap lens, which the five-coefficient model lacks.
     "moustache": lambda: Camera.overhead(dist=(-0.45, 0.55, 0.002, -0.001, -0.15, 0.25, 0.0, 0.0,

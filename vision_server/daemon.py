@@ -36,7 +36,11 @@ class Daemon:
                  sinks: list | None = None, max_frames: int = 0) -> None:
         self.cfg = cfg
         self.source = source
-        self.grab = GrabThread(source)
+        # A replay "as fast as possible" is processed whole; a camera or a paced source gets
+        # the drop-oldest queue (the loop never works on a stale frame).
+        replay_fast = cfg.source.fast and getattr(source, "name", "").split(":")[0] in (
+            "video", "images")
+        self.grab = GrabThread(source, lossless=replay_fast)
         self.pipeline = pipeline
         self.sinks = list(sinks or [])
         self.max_frames = max_frames
@@ -56,6 +60,8 @@ class Daemon:
         self.notes: dict[str, str] = {}  # things the operator should know (status shows them)
         self.on_frame: list[Callable[[Frame, FrameResult], None]] = []
         self.done = threading.Event()
+        self.health = FrameHealth()
+        self.heartbeat = time.monotonic()  # the loop's last iteration (the watchdog's evidence)
 
     # --- lifecycle ----------------------------------------------------------------------
 
@@ -131,6 +137,7 @@ class Daemon:
         try:
             while not self._stop.is_set():
                 frame = self.grab.get(0.02)
+                self.heartbeat = time.monotonic()
                 self._run_jobs()
                 if frame is None:
                     if self.grab.finished:
@@ -148,6 +155,7 @@ class Daemon:
 
     def _process_(self, frame: Frame) -> None:
         """One frame through the pipeline and out to every sink (frame-loop thread only)."""
+        self.health.check(frame)
         res = self.pipeline.process(frame)
         for s in self.sinks:
             s.publish(res)  # sinks never block and never raise (they count their failures)
@@ -183,6 +191,8 @@ class Daemon:
 
         src = self.source
         camera_state = getattr(src, "state", "?")
+        if camera_state == "open":
+            camera_state = self.health.state(self.grab, now)
         st = {
             "schema": 1,
             "service": f"vision-server {__version__}",
@@ -202,9 +212,63 @@ class Daemon:
             "model": {"version": self.pipeline.version or None,
                       "calibrated": self.pipeline.mapper is not None},
             "errors": self.pipeline.errors,
+            "frame_health": self.health.counts(),
             "sinks": {getattr(s, "name", type(s).__name__): s.status() for s in self.sinks},
             "notes": dict(self.notes),
         }
         if self.pipeline.mapper is None:
             st["notes"]["calibration"] = "uncalibrated: pixel positions only; relearn needed"
         return st
+
+
+class FrameHealth:
+    """What a camera can do wrong while still delivering frames: black frames (lens cap,
+    dead sensor), frozen ones (a driver repeating its last buffer), late ones (a frame older than
+    `late_s` when the loop takes it), and silence (no frame for `stall_s`)."""
+
+    def __init__(self, black_level: float = 8.0, frozen_after: int = 30, late_s: float = 0.05,
+                 stall_s: float = 1.0) -> None:
+        self.black_level, self.frozen_after = black_level, frozen_after
+        self.late_s, self.stall_s = late_s, stall_s
+        self.black = self.frozen = self.late = 0
+        self._black_run = self._same_run = 0
+        self._last_sig: bytes | None = None
+        self._last_t = time.monotonic()
+        self._was = "open"
+
+    def check(self, frame: Frame) -> None:
+        now = time.monotonic()
+        self._last_t = now
+        if now - frame.t_mono_s > self.late_s:
+            self.late += 1
+        small = frame.bgr[::16, ::16]
+        if float(small.mean()) < self.black_level:
+            self.black += 1
+            self._black_run += 1
+        else:
+            self._black_run = 0
+        sig = small.tobytes()
+        if sig == self._last_sig:
+            self._same_run += 1
+            if self._same_run >= self.frozen_after:
+                self.frozen += 1
+        else:
+            self._same_run = 0
+        self._last_sig = sig
+
+    def state(self, grab, now: float) -> str:
+        if self._black_run >= 3:
+            st = "black"
+        elif self._same_run >= self.frozen_after:
+            st = "frozen"
+        elif grab.grabbed and now - self._last_t > self.stall_s:
+            st = "stalled"
+        else:
+            st = "open"
+        if st != self._was:
+            (log.warning if st != "open" else log.info)("camera: %s", st)
+            self._was = st
+        return st
+
+    def counts(self) -> dict:
+        return {"black": self.black, "frozen": self.frozen, "late": self.late}

@@ -201,6 +201,9 @@ class Relearn:
             else:
                 self._note("relearn", f"refinement not used: {out['error']}")
             self.last = {**out, "refinement": "done"}
+        except Exception as e:  # noqa: BLE001 - e.g. the daemon stopped meanwhile
+            log.warning("relearn: refinement abandoned: %s", e)
+            self.last = {**self.last, "refinement": f"abandoned: {e}"}
         finally:
             self._busy.release()
 

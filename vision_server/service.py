@@ -120,9 +120,15 @@ class Service:
             if hasattr(signal, "SIGHUP"):
                 handlers[signal.SIGHUP] = signal.signal(signal.SIGHUP,
                                                         lambda *_: self._reload.set())
+        from vision_server.sdnotify import Notifier
+
+        notifier = Notifier()
         self.start()
+        notifier.ready(f"running on {self.source.name}")
         t0 = time.monotonic()
         last_report = t0
+        last_dog = 0.0
+        dog_every = notifier.watchdog_s / 3 if notifier.watchdog_s else 0.0
         try:
             while not self._stop.is_set() and not self.daemon.done.is_set():
                 self._stop.wait(0.1)
@@ -132,15 +138,23 @@ class Service:
                 now = time.monotonic()
                 if seconds and now - t0 >= seconds:
                     break
+                # The watchdog is fed only while the frame loop itself is alive: a hung loop
+                # gets the daemon restarted by systemd.
+                if dog_every and now - last_dog >= dog_every and now - self.daemon.heartbeat < 5:
+                    notifier.watchdog()
+                    last_dog = now
                 if now - last_report >= 5.0:
                     last_report = now
                     st = self.daemon.status()
+                    notifier.status(f"{st['fps']} fps, camera {st['source']['state']}, model "
+                                    f"{st['model']['version']}")
                     log.info("%d frames, %d fps, %d dropped, latency p50 %s ms, pipeline %s ms, "
                              "camera %s, model %s", st["frames_out"], st["fps"],
                              st["frames_dropped"], st["latency_ms"]["p50"],
                              st["stages_ms"]["total"], st["source"]["state"],
                              st["model"]["version"])
         finally:
+            notifier.stopping()
             self.stop()
             for sig, h in handlers.items():
                 signal.signal(sig, h)

@@ -169,7 +169,9 @@ class FakeCapture:
         self.reads += 1
         if self.reads > self.plan["fail_after"]:
             return False, None
-        return True, np.zeros((4, 4, 3), np.uint8)
+        # a grey, noisy frame (a black or repeated one would read as a camera fault)
+        return True, np.random.default_rng(self.reads).integers(90, 110, (16, 16, 3),
+                                                                 dtype=np.uint8)
 
     def release(self):
         self.opened = False

@@ -40,8 +40,11 @@ class GrabThread:
     replaced before the loop takes it is dropped and counted: the loop never works on a stale
     frame, and a slow loop never makes the source wait."""
 
-    def __init__(self, source: FrameSource) -> None:
+    def __init__(self, source: FrameSource, lossless: bool = False) -> None:
+        """`lossless`: wait for the loop instead of dropping (a replay "as fast as possible"
+        should be processed whole, not raced)."""
         self.source = source
+        self.lossless = lossless
         self._q: queue.Queue[Frame] = queue.Queue(maxsize=1)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -75,7 +78,15 @@ class GrabThread:
             self.put(frame)
 
     def put(self, frame: Frame) -> None:
-        """Offer a frame: the older waiting one, if any, is dropped."""
+        """Offer a frame: the older waiting one, if any, is dropped (unless lossless)."""
+        if self.lossless:
+            while not self._stop.is_set():
+                try:
+                    self._q.put(frame, timeout=0.1)
+                    return
+                except queue.Full:
+                    continue
+            return
         try:
             self._q.put_nowait(frame)
         except queue.Full:

@@ -41,7 +41,9 @@ class SimSource:
         self.state = "open"
 
     def period_frames(self) -> int:
-        return max(1, round(self.cfg.sim.period_s * self.fps)) if self.cfg.sim.motion else 1
+        # A still scene still gets a few noise draws, as a real sensor would: identical
+        # frames are what a frozen camera sends.
+        return max(1, round(self.cfg.sim.period_s * self.fps)) if self.cfg.sim.motion else 8
 
     def move_camera(self, camera: Camera) -> None:
         """The camera was moved: everything rendered so far is stale."""
