@@ -210,3 +210,75 @@ def format_latency(r: dict) -> str:
             f"{'dropped':>8s}\n"
             f"{r['p50_ms']:8.3f} {r['p90_ms']:8.3f} {r['p99_ms']:8.3f} {r['max_ms']:8.3f} "
             f"{r['pipeline_ms']:12.3f} {r['dropped']:8d}")
+
+
+def run_relearn_bench(repeats: int = 3, fps: float = 60.0, progress=None) -> dict:
+    """Time from a relearn request to a validated new model in use (with the warm worker),
+    and what the frame loop dropped meanwhile, on the simulated field at `fps`."""
+    import tempfile
+
+    from calib.camera import Camera
+    from vision_server.config import with_overrides
+    from vision_server.daemon import Daemon
+    from vision_server.pipeline import Pipeline
+    from vision_server.relearn import Relearn
+    from vision_server.sources.synthetic import SimSource
+    from vision_server.store import ModelStore
+
+    cfg = with_overrides(Config(), {"sim.fps": fps, "sim.period_s": 1.0,
+                                    "calibration.frames": 3})
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        store = ModelStore(tmp)
+        src = SimSource(cfg)
+        src.open()
+        for _ in range(src.period_frames()):
+            src.read(0.1)  # render the period before measuring
+        d = Daemon(cfg, src, Pipeline(cfg))
+        rl = Relearn(cfg, d, store)
+        d.start()
+        rl.start()
+        try:
+            for k in range(repeats):
+                cam = Camera.overhead(position_cm=(5.0 * k, -3.0 * k), height_cm=230 + 5 * k,
+                                      yaw_rad=0.05 * k)
+                src.move_camera(cam)
+                src.show_board(True)
+                for _ in range(3):
+                    src.read(0.1)
+                time.sleep(0.3)
+                drop0, out0, t0 = d.grab.dropped, d.frames_out, time.monotonic()
+                res = rl.handle(json.dumps({"camera_height_cm": cam.center_cm[2],
+                                            "force": True}).encode(), {}, lambda t: None)
+                t_first = time.monotonic() - t0
+                while rl.last.get("refinement") == "running" and time.monotonic() - t0 < 120:
+                    time.sleep(0.02)
+                t_refined = time.monotonic() - t0
+                frames = d.frames_out - out0
+                row = {"first_model_s": round(res.get("in_use_after_s", t_first), 3),
+                       "first": res.get("architecture"),
+                       "first_heldout_cm": res.get("heldout_error_cm"),
+                       "refined_s": round(rl.last.get("in_use_after_s", t_refined), 3),
+                       "refined": rl.last.get("architecture") if rl.last.get("ok") else
+                       rl.last.get("error"),
+                       "loop_fps": round(frames / max(time.monotonic() - t0, 1e-9), 1),
+                       "dropped": d.grab.dropped - drop0, "ok": bool(res.get("ok"))}
+                rows.append(row)
+                src.show_board(False)
+                if progress:
+                    progress(json.dumps(row))
+        finally:
+            rl.stop()
+            d.stop()
+    return {"fps": fps, "rows": rows}
+
+
+def format_relearn(r: dict) -> str:
+    lines = [f"vision-server bench --relearn: request to validated model in use, warm worker, "
+             f"simulated field at {r['fps']:.0f} frames/s", "",
+             f"{'first model s':>14s} {'refined s':>10s} {'loop fps':>9s} {'dropped':>8s}  "
+             "models"]
+    for x in r["rows"]:
+        lines.append(f"{x['first_model_s']:14.3f} {x['refined_s']:10.3f} {x['loop_fps']:9.1f} "
+                     f"{x['dropped']:8d}  {x['first']} -> {x['refined']}")
+    return "\n".join(lines)

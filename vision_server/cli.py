@@ -275,6 +275,8 @@ def _add_bench(sub) -> None:
     p.add_argument("--fps", type=float, default=120.0, help="--latency: frame rate")
     p.add_argument("--soak", type=int, default=0, metavar="N",
                    help="N frames through the whole daemon: fps over time and memory")
+    p.add_argument("--relearn", action="store_true",
+                   help="time from a relearn request to the new model in use, frames dropped")
     p.add_argument("--json", help="write the results here")
     p.set_defaults(func=cmd_bench)
 
@@ -286,7 +288,10 @@ def cmd_bench(args) -> int:
 
     setup_logging("warning", args.verbose)
     say = (lambda m: print(m, file=sys.stderr)) if args.verbose else None
-    if args.soak:
+    if args.relearn:
+        res = bench.run_relearn_bench(3, 60.0, say)
+        print(bench.format_relearn(res))
+    elif args.soak:
         from vision_server.soak import format_soak, run_soak
 
         res = run_soak(args.soak, progress=lambda m: print(m, file=sys.stderr))

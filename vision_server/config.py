@@ -207,6 +207,9 @@ class ZenohConfig:
     multicast_scouting: bool = _opt(False, "Zenoh multicast scouting (224.0.0.224); off keeps "
                                     "everything on the configured endpoints")
     prefix: str = _opt("soccer/vision", "key prefix; with a camera name: prefix/<camera>")
+    config_file: str = _opt("", "a Zenoh JSON5 configuration to start from (access control, "
+                            "TLS, ...); the keys above override it",
+                            example='"/etc/vision-server/zenoh.json5"')
 
 
 @dataclass(frozen=True)

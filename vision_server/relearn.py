@@ -227,6 +227,9 @@ class Relearn:
                     "error": f"the new model ({held:.4f} cm held out) is worse than the current "
                              f"one on this capture ({cur:.4f} cm); send force to use it anyway"}
         if refining:
+            if res["architecture"] == self.last.get("architecture"):
+                return {"ok": False, "reason": "nothing_to_add", **fig,
+                        "error": "cross-validation kept the lens model alone: it stays"}
             prev = self.last.get("heldout_error_cm")
             if prev is not None and held > prev:
                 return {"ok": False, "reason": "not_better", **fig,

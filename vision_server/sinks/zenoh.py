@@ -24,7 +24,7 @@ log = logging.getLogger(__name__)
 
 
 def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
-    c = zenoh.Config()
+    c = zenoh.Config.from_file(cfg.config_file) if cfg.config_file else zenoh.Config()
     c.insert_json5("mode", json.dumps(cfg.mode))
     c.insert_json5("scouting/multicast/enabled", json.dumps(bool(cfg.multicast_scouting)))
     c.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
