@@ -7,9 +7,7 @@ from tests.vision_server.conftest import jpeg, run_frames
 from vision_server.evaluate import Accuracy
 from vision_server.sim.render import Effects
 
-# Issue 4 asks 0.4 degrees at 1280 x 1024; we reach about 0.65 (two robots next to white lines
-# carry most of it), so this guards the level reached, not the target.
-CAMERAS = [("default", 1.0), ("h200", 1.0), ("h240-rot30", 1.0), ("1280x1024", 0.8)]
+CAMERAS = [("default", 1.0), ("h200", 1.0), ("h240-rot30", 1.0), ("1280x1024", 0.4)]
 
 
 def _accuracy(results):

@@ -25,6 +25,8 @@ from vision_server.config import DetectConfig
 from vision_server.detect.colors import SEED_BIT, ColorTable
 from vision_server.markers import MarkerLayout
 
+GROW_ACROSS_PX = 0.8
+
 
 @dataclass(frozen=True)
 class RobotObs:
@@ -146,8 +148,8 @@ class Detector:
                 area = (m["m00"] + 0.5 * cv2.arcLength(cnt, True) + 1.0) * step * step
                 if m["m00"] > 0:
                     u, v = m["m10"] / m["m00"] * step, m["m01"] / m["m00"] * step
-                else:
-                    u, v = float(cnt[:, 0, 0].mean()) * step, float(cnt[:, 0, 1].mean()) * step
+                else:  # a speck or a sliver with no area: its first point will do
+                    u, v = float(cnt[0, 0, 0]) * step, float(cnt[0, 0, 1]) * step
                 if cid == ball_code:
                     ball_cands.append((u, v, area))
                 else:
@@ -157,56 +159,128 @@ class Detector:
         sc = self._px_per_cm(centres, areas)
         expect = self._team_area_cm2 * sc * sc
         ratio = areas / np.maximum(expect, 1e-9)
-        seeds_px, seeds_cls, seeds_s = [], [], []
+        seeds_px, seeds_cls, seeds_s, seeds_alt = [], [], [], []
         for i, (u, v, area, k) in enumerate(seeds):
             if ratio[i] < self.cfg.min_patch_fraction * 0.5:
                 continue  # a speck, not a patch
             n = int(round(ratio[i])) if ratio[i] > 1.6 else 1
             if n > 1:
-                # several same-team patches in one blob (touching robots): split it
-                for c in self._split(cls, u, v, area, step, k, n):
-                    seeds_px.append(c)
-                    seeds_cls.append(k)
-                    seeds_s.append(sc[i])
+                # Several same-team patches in one blob (touching robots): split it. Where
+                # the blob's shape leaves two ways to split it, both go to the fine stage and
+                # the one whose patterns read best wins.
+                for alt, centres in enumerate(self._split(cls, u, v, area, step, k, n)):
+                    for c in centres:
+                        seeds_px.append(c)
+                        seeds_cls.append(k)
+                        seeds_s.append(sc[i])
+                        seeds_alt.append((i, alt))
             else:
                 seeds_px.append((u, v))
                 seeds_cls.append(k)
                 seeds_s.append(sc[i])
-        robots, dropped = self._robots(bgr, np.array(seeds_px, float).reshape(-1, 2),
-                                       np.array(seeds_cls, int), np.array(seeds_s, float))
-        ball = self._ball(bgr, ball_cands, robots)
-        return Detections(robots, ball, len(seeds_px) + len(ball_cands), dropped)
+                seeds_alt.append(None)
+        seeds_px = np.array(seeds_px, float).reshape(-1, 2)
+        seeds_s = np.array(seeds_s, float)
+        balls = self._ball_candidates(ball_cands)
+        if not len(seeds_px) and balls is None:
+            return Detections([], None, 0, 0)
+        # One batch of full-resolution windows for the robots and the ball candidates.
+        lay = self.layout
+        r = len(seeds_px)
+        half = 0
+        if r:
+            # The marker lies within 7.2 cm of its team patch's centre (lever/2 +
+            # half-diagonal).
+            half = int(math.ceil(float(seeds_s.max()) * (0.5 * self._lever_cm
+                                                         + lay.half * math.sqrt(2)) + 1.5))
+        centres = seeds_px
+        if balls is not None:
+            half = max(half, int(math.ceil(float(balls[2].max()) * 1.6 + 2)))
+            centres = np.concatenate([seeds_px, balls[0]])
+        batch = self._batch(bgr, centres, half)
+        robots, dropped = self._robots(seeds_px, np.array(seeds_cls, int), seeds_s,
+                                       [x[:r] for x in batch], seeds_alt)
+        ball = None
+        if balls is not None:
+            ball = self._ball(balls, [x[r:] for x in batch], robots)
+        return Detections(robots, ball, r + len(ball_cands), dropped)
 
-    def _split(self, cls, u, v, area, step, k, n):
-        """k-means centres of a blob's pixels that holds n team patches."""
+    def _ball_candidates(self, cands: list):
+        """(centres, px/cm, radius px) of the coarse orange blobs near the ball's size."""
+        if not cands:
+            return None
+        pts = np.array([[c[0], c[1]] for c in cands])
+        s = self._px_per_cm(pts, np.zeros(0))
+        r_px = self.ball_r_cm * s
+        area0 = np.array([c[2] for c in cands]) / (math.pi * r_px ** 2)
+        keep = (area0 > 0.3 * self.cfg.ball_min_fraction) & (area0 < 2 * self.cfg.ball_max_fraction)
+        if not keep.any():
+            return None
+        return pts[keep], s[keep], r_px[keep]
+
+    def _batch(self, bgr: np.ndarray, centres: np.ndarray, half: int):
+        """Windows around `centres`, unmixed: (c1, c2, edge, alpha, u, v), each (W, P)."""
+        col, uu, vv, rid, inside, n = self._windows(bgr, centres, half)
+        c1, c2, edge, alpha = self._unmix(col, rid, inside, len(centres), n)
+        shape = (len(centres), n * n)
+        return tuple(x.reshape(shape) for x in (c1, c2, edge, alpha, uu, vv))
+
+    def _split(self, cls, u, v, area, step, k, n) -> list[list[tuple[float, float]]]:
+        """Ways to split a blob that holds n team patches: lists of n centres each."""
         r = int(math.ceil(math.sqrt(area) / step)) + 2
         y0, x0 = max(int(v / step) - r, 0), max(int(u / step) - r, 0)
         sub = cls[y0:y0 + 2 * r + 1, x0:x0 + 2 * r + 1]
         ys, xs = np.nonzero(sub == (k | SEED_BIT))
         if len(xs) < 2 * n:
-            return [(u, v)]
+            return [[(u, v)]]
         pts = (np.c_[xs + x0, ys + y0] * step).astype(np.float32)
+        if n == 2:
+            # Two patches side by side: split across an axis of the blob at the median. A long
+            # blob has one way; a square one (two patches back to back) has two.
+            c = pts.mean(axis=0)
+            vals, vecs = np.linalg.eigh(np.cov((pts - c).T))
+            axes = [vecs[:, 1]] if vals[1] > 2.0 * max(vals[0], 1e-9) else [vecs[:, 1],
+                                                                            vecs[:, 0]]
+            out = []
+            for ax in axes:
+                proj = (pts - c) @ ax
+                cut = np.median(proj)
+                out.append([tuple(pts[proj <= cut].mean(axis=0)),
+                            tuple(pts[proj > cut].mean(axis=0))])
+            return out
+        cv2.setRNGSeed(1)  # k-means++ draws its start: the same frame must give the same split
         crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 0.1)
         _, _, cen = cv2.kmeans(pts, n, None, crit, 3, cv2.KMEANS_PP_CENTERS)
-        return [tuple(c) for c in cen]
-
-    # --- robots --------------------------------------------------------------------------
+        return [[tuple(c) for c in cen]]
 
     def _windows(self, bgr: np.ndarray, centres: np.ndarray, half: int):
-        """Pixels in a (2 half + 1)^2 window around each centre, flattened: colours (P, 3),
-        coordinates (P,), the window each pixel belongs to (P,), and whether it lies inside
-        the image."""
+        """Pixels in a (2 half + 1)^2 window around each centre: colours (W * n, n, 3) (a
+        stack of windows, one image to OpenCV), coordinates (P,), the window each pixel
+        belongs to (P,), and whether it lies inside the image."""
         h, w = bgr.shape[:2]
         off = np.arange(-half, half + 1)
         n = len(off)
         cu = np.rint(centres[:, 0]).astype(int)
         cv = np.rint(centres[:, 1]).astype(int)
+        col = np.empty((len(cu), n, n, 3), np.uint8)
+        border = []
+        for i, (u, v) in enumerate(zip((cu - half).tolist(), (cv - half).tolist(),
+                                       strict=True)):
+            if u >= 0 and v >= 0 and u + n <= w and v + n <= h:
+                col[i] = bgr[v:v + n, u:u + n]  # slicing: far cheaper than fancy indexing
+            else:
+                border.append(i)
         uu = np.broadcast_to(cu[:, None, None] + off[None, None, :], (len(cu), n, n))
         vv = np.broadcast_to(cv[:, None, None] + off[None, :, None], (len(cu), n, n))
-        inside = ((uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)).ravel()
-        col = bgr[np.clip(vv, 0, h - 1), np.clip(uu, 0, w - 1)].reshape(-1, 3)
+        if border:
+            b = np.array(border)
+            col[b] = bgr[np.clip(vv[b], 0, h - 1), np.clip(uu[b], 0, w - 1)]
+            inside = ((uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)).ravel()
+        else:
+            inside = None
         rid = np.repeat(np.arange(len(cu)), n * n)
-        return col, uu.ravel().astype(np.float32), vv.ravel().astype(np.float32), rid, inside, n
+        return (col.reshape(-1, n, 3), uu.ravel().astype(np.float32),
+                vv.ravel().astype(np.float32), rid, inside, n)
 
     def _unmix(self, col: np.ndarray, rid: np.ndarray, inside: np.ndarray, n_win: int, n: int):
         """Each pixel as a blend of two classes (c1, c2, whether they differ, the share alpha
@@ -214,8 +288,10 @@ class Detector:
         measured on the window's pure pixels (a per-robot colour model: lighting and
         compression shift colours away from the configured ones)."""
         k = self.n_classes
-        cls = (self.colors.classify(col) & ~np.uint8(SEED_BIT)).astype(np.int32)
-        cls[~inside] = 0
+        cls = (self.colors.classify(col) & ~np.uint8(SEED_BIT)).astype(np.int32).ravel()
+        if inside is not None:
+            cls[~inside] = 0
+        col = col.reshape(-1, 3)
         g = cls.reshape(n_win, n, n)
         # Neighbour classes by shifted slices (np.pad costs more than all of this).
         up, down, lt, rt = (np.empty_like(g) for _ in range(4))
@@ -226,13 +302,14 @@ class Detector:
         nbrs = [x.ravel() for x in (up, down, lt, rt)]
         pure = (nbrs[0] == cls) & (nbrs[1] == cls) & (nbrs[2] == cls) & (nbrs[3] == cls)
         idx = rid * k + cls
-        pi = idx[pure]
-        count = np.bincount(pi, minlength=n_win * k)
         colf = col.astype(np.float32)
-        pc = colf[pure]
+        # Mean colour of each class's pure pixels per window (bincount with the purity as a
+        # weight: no masked copies).
+        wpure = pure.astype(np.float64)
+        count = np.bincount(idx, weights=wpure, minlength=n_win * k)
         mu = np.empty((n_win * k, 3), np.float32)
         for c in range(3):
-            mu[:, c] = np.bincount(pi, weights=pc[:, c], minlength=n_win * k)
+            mu[:, c] = np.bincount(idx, weights=wpure * colf[:, c], minlength=n_win * k)
         nominal = np.tile(self.colors.nominal_bgr.astype(np.float32), (n_win, 1))
         have = count > 0
         mu[have] /= count[have, None]
@@ -245,27 +322,37 @@ class Detector:
         # classes on either side of it (a yellow-cyan seam can read as a third colour, light
         # green). Of these pairs, the one that explains its colour best (least residual off
         # the line between the two colours) is taken, with the share alpha of the first.
-        base = rid * k
-        up_, down_, lt_, rt_ = nbrs
-        pairs = [(cls, nb) for nb in nbrs] + [(up_, down_), (lt_, rt_)]
-        best_res = np.full(len(cls), np.inf, np.float32)
-        c1, c2 = cls.copy(), cls.copy()
-        alpha = np.ones(len(cls), np.float32)
-        for a_cls, b_cls in pairs:
-            mu_a = mu[base + a_cls]
-            d = mu_a - mu[base + b_cls]
+        # Only pixels with a differing neighbour can be blends: the rest are their own class.
+        e = np.flatnonzero(~pure)
+        ce = cls[e]
+        ne = [nb[e] for nb in nbrs]
+        base = rid[e] * k
+        col_e = colf[e]
+        # Colours and offsets gathered once per class taking part, then paired.
+        mu_c = [mu[base + ce]] + [mu[base + nb] for nb in ne]
+        offs = [col_e - m for m in mu_c[:1] + mu_c[1::2]]  # own, up, left (the pairs' first)
+        oo = [np.einsum("ij,ij->i", o, o) for o in offs]
+        pairs = [(0, 0, ce, ne[j], j + 1) for j in range(4)] + [
+            (1, 1, ne[0], ne[1], 2), (2, 3, ne[2], ne[3], 4)]
+        best_res = np.full(len(e), np.inf, np.float32)
+        c1e, c2e = ce.copy(), ce.copy()
+        ae = np.ones(len(e), np.float32)
+        for ia, ma, a_cls, b_cls, mb in pairs:
+            d = mu_c[ma] - mu_c[mb]
+            off = offs[ia]
             dd = np.maximum(np.einsum("ij,ij->i", d, d), 1e-3)
-            off = colf - mu_a
+            od = np.einsum("ij,ij->i", off, d)
             # colour = mu_b + t (mu_a - mu_b)  <=>  colour - mu_a = (t - 1) d
-            t = 1.0 + np.einsum("ij,ij->i", off, d) / dd
-            np.clip(t, 0.0, 1.0, out=t)
-            res = off - (t - 1.0)[:, None] * d
-            res = np.einsum("ij,ij->i", res, res)
+            tm1 = np.clip(od / dd, -1.0, 0.0)  # t - 1
+            res = oo[ia] - 2 * tm1 * od + tm1 * tm1 * dd
             better = (a_cls != b_cls) & (res < best_res)
             best_res = np.where(better, res, best_res)
-            c1 = np.where(better, a_cls, c1)
-            c2 = np.where(better, b_cls, c2)
-            alpha = np.where(better, t, alpha)
+            c1e = np.where(better, a_cls, c1e)
+            c2e = np.where(better, b_cls, c2e)
+            ae = np.where(better, tm1 + 1.0, ae)
+        c1, c2 = cls.copy(), cls.copy()
+        alpha = np.ones(len(cls), np.float32)
+        c1[e], c2[e], alpha[e] = c1e, c2e, ae
         return c1, c2, c2 != c1, alpha
 
     @staticmethod
@@ -273,21 +360,13 @@ class Detector:
         """The share of each pixel covered by class k (k a scalar or per-pixel array)."""
         return alpha * (c1 == k) + (1.0 - alpha) * ((c2 == k) & edge)
 
-    def _robots(self, bgr: np.ndarray, seeds: np.ndarray, seed_cls: np.ndarray,
-                s: np.ndarray) -> tuple[list[RobotObs], int]:
+    def _robots(self, seeds: np.ndarray, seed_cls: np.ndarray, s: np.ndarray,
+                batch, alts: list | None = None) -> tuple[list[RobotObs], int]:
         if len(seeds) == 0:
             return [], 0
         lay = self.layout
         r = len(seeds)
-        # The marker lies within 7.2 cm of its team patch's centre (lever/2 + half-diagonal).
-        half = int(math.ceil(float(s.max()) * (0.5 * self._lever_cm + lay.half * math.sqrt(2))
-                             + 1.5))
-        col, uu, vv, rid, inside, n = self._windows(bgr, seeds, half)
-        cls, partner, edge, alpha = self._unmix(col, rid, inside, r, n)
-        # Per-window arrays (R, P): reductions along the last axis are plain sums.
-        shape = (r, n * n)
-        cls, partner, edge, alpha = (x.reshape(shape) for x in (cls, partner, edge, alpha))
-        uu, vv = uu.reshape(shape), vv.reshape(shape)
+        cls, partner, edge, alpha, uu, vv = batch
         team_w = self._weight(cls, partner, edge, alpha, seed_cls[:, None])
         id_ws = [self._weight(cls, partner, edge, alpha, k) for k in self.colors.id_ids]
         id_all = sum(id_ws[1:], id_ws[0])
@@ -298,28 +377,40 @@ class Detector:
             with np.errstate(invalid="ignore", divide="ignore"):
                 return np.c_[(w * uu).sum(1) / m0, (w * vv).sum(1) / m0], m0
 
-        # 0: the team patch's core around the seed, then the ID colour around that.
+        # 0: the team patch's core around the seed, then the ID colour around that, pulled
+        # towards its densest part (mean shift): a touching neighbour's ID squares are in the
+        # first ring too, but they lose the second.
         du, dv = uu - seeds[:, :1], vv - seeds[:, 1:]
         t, _ = centroid(team_w * ((du * du + dv * dv) < (2.2 * sp) ** 2))
         du, dv = uu - t[:, :1], vv - t[:, 1:]
         f, _ = centroid(id_all * ((du * du + dv * dv) < ((self._lever_cm + lay.half * 0.9)
                                                           * sp) ** 2))
-        # 1: oriented masks of the patches in that pose (they keep touching robots apart).
-        axis = f - t
-        ax = axis / np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-9)
-        c = t + (f - t) * (-self._a_team / self._lever_cm)
-        du, dv = uu - c[:, :1], vv - c[:, 1:]
-        axu, axv = ax[:, :1], ax[:, 1:]
-        a = (du * axu + dv * axv) / sp
-        b = (du * axv - dv * axu) / sp  # along the robot's left, as seen in the image
+        for radius_cm in (0.9 * lay.half * math.sqrt(2), 0.75 * lay.half * math.sqrt(2)):
+            du, dv = uu - f[:, :1], vv - f[:, 1:]
+            f_new, m0 = centroid(id_all * ((du * du + dv * dv) < (radius_cm * sp) ** 2))
+            f = np.where(m0[:, None] > 0, f_new, f)
+        # 1, 2: oriented masks of the patches in the current pose (they keep touching robots
+        # apart); the second pass starts from the first's pose.
         grow = 0.8 / sp  # a pixel's reach, in cm
+        grow_b = GROW_ACROSS_PX / sp
         a0, a1, b0, b1 = self._team_rect
         fa0, fa1, _, _ = self._front_rect
-        in_b = (b >= b0 - grow) & (b <= b1 + grow)
-        team_mask = in_b & (a >= a0 - grow) & (a <= a1 + grow)
-        front_mask = in_b & (a >= fa0 - grow) & (a <= fa1 + grow)
-        t, team_area = centroid(team_w * team_mask)
-        f, id_area = centroid(id_all * front_mask)
+        for _ in range(2):
+            axis = f - t
+            ax = axis / np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-9)
+            c = t + (f - t) * (-self._a_team / self._lever_cm)
+            du, dv = uu - c[:, :1], vv - c[:, 1:]
+            axu, axv = ax[:, :1], ax[:, 1:]
+            a = (du * axu + dv * axv) / sp
+            b = (du * axv - dv * axu) / sp  # along the robot's left, as seen in the image
+            # The masks reach most of a pixel beyond the patch edges, for the partial pixels.
+            # (Ending them at the edges across the robot, where a touching neighbour's patch
+            # lies, was tried: it costs isolated robots more than it gives touching ones.)
+            in_b = (b >= b0 - grow_b) & (b <= b1 + grow_b)
+            team_mask = in_b & (a >= a0 - grow) & (a <= a1 + grow)
+            front_mask = in_b & (a >= fa0 - grow) & (a <= fa1 + grow)
+            t, team_area = centroid(team_w * team_mask)
+            f, id_area = centroid(id_all * front_mask)
         # Votes: each ID colour's weight inside the left and the right square.
         left = front_mask & (b > 0)
         right = front_mask & ~left
@@ -339,6 +430,31 @@ class Detector:
               & (id_ratio <= hi) & (conf >= self.cfg.min_confidence))
         centre = t + (f - t) * (-self._a_team / self._lever_cm)
         ids = np.argmax(votes_l, 1) * len(id_ws) + np.argmax(votes_r, 1)
+        # Of the ways a merged blob was split, keep the one whose patterns read best.
+        groups: dict[int, dict[int, list[int]]] = {}
+        for i, ga in enumerate(alts or []):
+            if ga is not None:
+                groups.setdefault(ga[0], {}).setdefault(ga[1], []).append(i)
+        n_alt_seeds = 0
+        for ways in groups.values():
+            if len(ways) < 2:
+                continue
+            def score(members):
+                return float(np.mean(np.where(ok[members], conf[members], -1.0)))
+            best = max(ways, key=lambda a: score(ways[a]))
+            for a, members in ways.items():
+                if a != best:
+                    ok[members] = False
+                    n_alt_seeds += len(members)
+        # Two tops cannot overlap: centres closer than most of a side mean that one pose was
+        # pulled onto a touching neighbour's patches; the less certain one is not published.
+        idx = np.flatnonzero(ok)
+        if len(idx) > 1:
+            cc = centre[idx]
+            dist = np.linalg.norm(cc[:, None] - cc[None], axis=2) / s[idx][:, None]
+            np.fill_diagonal(dist, np.inf)
+            for a_, b_ in zip(*np.nonzero(np.triu(dist < 0.75 * lay.size_cm)), strict=True):
+                ok[idx[a_ if conf[idx[a_]] < conf[idx[b_]] else b_]] = False
         out: list[RobotObs] = []
         keys: dict[tuple[str, int], int] = {}
         tl, fl, cl, confl = t.tolist(), f.tolist(), centre.tolist(), conf.tolist()
@@ -349,29 +465,15 @@ class Detector:
                                 confl[i]))
         # The same pattern twice: which one is real would be a guess, so neither is published.
         kept = [o for o in out if keys[(o.team, o.id)] == 1]
-        return kept, r - len(kept)
+        return kept, r - n_alt_seeds - len(kept)
 
     # --- ball ----------------------------------------------------------------------------
 
-    def _ball(self, bgr: np.ndarray, cands: list, robots: list[RobotObs]) -> BallObs | None:
-        if not cands:
-            return None
-        pts = np.array([[c[0], c[1]] for c in cands])
-        s = self._px_per_cm(pts, np.zeros(0))
-        r_px = self.ball_r_cm * s
-        # A coarse blob far from the ball's size is not worth a look at full resolution.
-        area0 = np.array([c[2] for c in cands]) / (math.pi * r_px ** 2)
-        keep = (area0 > 0.3 * self.cfg.ball_min_fraction) & (area0 < 2 * self.cfg.ball_max_fraction)
-        if not keep.any():
-            return None
-        pts, s, r_px = pts[keep], s[keep], r_px[keep]
-        half = int(math.ceil(float(r_px.max()) * 1.6 + 2))
-        col, uu, vv, rid, inside, n = self._windows(bgr, pts, half)
+    def _ball(self, balls, batch, robots: list[RobotObs]) -> BallObs | None:
+        pts, s, r_px = balls
         m = len(pts)
-        cls, partner, edge, alpha = self._unmix(col, rid, inside, m, n)
-        shape = (m, n * n)
-        w = self._weight(cls, partner, edge, alpha, self.colors.ball_id).reshape(shape)
-        uu, vv = uu.reshape(shape), vv.reshape(shape)
+        cls, partner, edge, alpha, uu, vv = batch
+        w = self._weight(cls, partner, edge, alpha, self.colors.ball_id)
         du, dv = uu - pts[:, :1], vv - pts[:, 1:]
         w = w * ((du * du + dv * dv) < (1.5 * r_px[:, None]) ** 2)
         area = w.sum(1)
