@@ -138,22 +138,17 @@ def _net_from_dict(d: dict) -> MLP:
                [np.asarray(b, float) for b in d["biases"]])
 
 
-@dataclass
-class Mapper:
-    """Base of the mappers. `info` carries the provenance and error figures that go into the
-    ONNX metadata."""
+class PlaneMapping:
+    """The contract's calls, given `map_plane(px)` (pixels to the plane z = 0) and
+    `camera_center_cm`: shared by the in-memory mappers and the ONNX runtime."""
 
-    image_size: tuple[int, int]
     camera_center_cm: np.ndarray
-    info: dict = field(default_factory=dict)
-    kind = "base"
 
     def map_plane(self, px: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
         raise NotImplementedError
 
     def __call__(self, px: np.ndarray, z_cm: float | np.ndarray = 0.0) -> np.ndarray:
-        px = np.asarray(px, float).reshape(-1, 2)
-        plane = self.map_plane(px)
+        plane = self.map_plane(np.asarray(px, float).reshape(-1, 2))
         if np.all(np.asarray(z_cm) == 0):
             return plane
         return parallax(plane, self.camera_center_cm, z_cm)
@@ -162,6 +157,17 @@ class Mapper:
         f = np.asarray(field_cm, float)
         z = f[:, 2] if f.shape[1] > 2 else 0.0
         return np.linalg.norm(self(px, z) - f[:, :2], axis=1)
+
+
+@dataclass
+class Mapper(PlaneMapping):
+    """Base of the mappers. `info` carries the provenance and error figures that go into the
+    ONNX metadata."""
+
+    image_size: tuple[int, int]
+    camera_center_cm: np.ndarray
+    info: dict = field(default_factory=dict)
+    kind = "base"
 
     @property
     def architecture(self) -> str:

@@ -22,7 +22,7 @@ from onnx import TensorProto, helper
 
 from calib.camera import Camera
 from calib.errors import ModelFileError
-from calib.mappers import HomographyMapper, HybridMapper, Mapper, MLPMapper, parallax
+from calib.mappers import HomographyMapper, HybridMapper, Mapper, MLPMapper, PlaneMapping
 from calib.train import MLP
 
 OPSET = 17
@@ -364,7 +364,7 @@ def read_metadata(data: bytes) -> dict[str, str]:
     return {p.key: p.value for p in model.metadata_props}
 
 
-class OnnxMapper:
+class OnnxMapper(PlaneMapping):
     """A model file run by onnxruntime: `mapper(px, z_cm)` like the in-memory mappers."""
 
     def __init__(self, source: str | Path | bytes, name: str = "") -> None:
@@ -436,17 +436,6 @@ class OnnxMapper:
         if len(x) == 0:
             return np.zeros((0, 2))
         return self.session.run(None, {"px": x})[0].astype(float)
-
-    def __call__(self, px: np.ndarray, z_cm: float | np.ndarray = 0.0) -> np.ndarray:
-        plane = self.map_plane(px)
-        if np.all(np.asarray(z_cm) == 0):
-            return plane
-        return parallax(plane, self.camera_center_cm, z_cm)
-
-    def residuals(self, px: np.ndarray, field_cm: np.ndarray) -> np.ndarray:
-        f = np.asarray(field_cm, float)
-        z = f[:, 2] if f.shape[1] > 2 else 0.0
-        return np.linalg.norm(self(px, z) - f[:, :2], axis=1)
 
     def info(self) -> dict:
         """Metadata for status and the model query (parameters left out: they are large)."""

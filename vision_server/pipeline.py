@@ -63,12 +63,7 @@ class Pipeline:
     """Frames to results. `set_mapper_` swaps the model: frame-loop thread only."""
 
     def __init__(self, cfg: Config, mapper=None, version: str = "") -> None:
-        self.cfg = cfg
-        self.layout = MarkerLayout.from_config(cfg.markers)
-        self.colors = ColorTable.build(cfg.colors, self.layout)
-        self.mask = field_polygon(cfg)
-        self.robot_z_cm = cfg.markers.robot_height_cm
-        self.ball_z_cm = cfg.markers.ball_diameter_cm / 2
+        self.reconfigure_(cfg)
         self.errors = 0
         self._rlog = RateLimitedLog()
         self.mapper = None
