@@ -112,23 +112,30 @@ def free_port() -> int:
 
 def _subscriber(endpoint: str, key: str, n: int, ready, out) -> None:
     """In another process: receive frames, note capture-to-receipt latency."""
+    import threading
+
     from vision_server.client import client_session
 
     s = client_session(endpoint)
     lat: list[float] = []
-    done = multiprocessing.Event()
+    done = threading.Event()
+    last = [time.monotonic()]
 
     def on_sample(sample):
         now = time.time()
         msg = json.loads(sample.payload.to_bytes())
-        if msg["frame"] >= 0:
-            lat.append((now - msg["t_capture"]) * 1e3)
-        if len(lat) >= n:
+        lat.append((now - msg["t_capture"]) * 1e3)
+        last[0] = time.monotonic()
+        if msg["frame"] >= n - 1:
             done.set()
 
     sub = s.declare_subscriber(key, on_sample)
     ready.set()
-    done.wait(60)
+    t0 = time.monotonic()
+    # until the last frame, or 3 s without a sample once they flow (bounded either way)
+    while not done.wait(0.2) and time.monotonic() - t0 < 120:
+        if lat and time.monotonic() - last[0] > 3.0:
+            break
     sub.undeclare()
     s.close()
     out.put(lat)

@@ -55,6 +55,8 @@ class SimSource:
         """Lay the chessboard on the field (or take it away)."""
         with self._lock:
             self._board = (spec or board_spec(self.cfg)) if on else None
+            for k in [k for k in self._cache if isinstance(k, tuple)]:
+                del self._cache[k]
 
     def read(self, timeout_s: float) -> Frame | None:
         if self.state != "open":
@@ -65,7 +67,13 @@ class SimSource:
             next(self._pacer)
         with self._lock:
             if self._board is not None:
-                img = self.world.board_image(self._board, index=self.index)
+                # A few noise draws of the board, rendered once: a camera delivers the board at
+                # its frame rate, and so must the simulation.
+                key = ("board", self.index % 8)
+                img = self._cache.get(key)
+                if img is None:
+                    img = self.world.board_image(self._board, index=self.index % 8)
+                    self._cache[key] = img
             else:
                 key = self.index % self.period_frames()
                 img = self._cache.get(key)
