@@ -48,8 +48,13 @@ def field_polygon(cfg: Config) -> np.ndarray:
 
 
 def points_in_polygon(poly: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """Even-odd test for each point (any simple polygon)."""
+    """Even-odd test for each point (any simple polygon; an axis-aligned rectangle, the
+    default mask, by four comparisons)."""
     pts = np.asarray(pts, float).reshape(-1, 2)
+    if len(poly) == 4 and _axis_aligned(poly):
+        lo, hi = poly.min(axis=0), poly.max(axis=0)
+        return ((pts[:, 0] >= lo[0]) & (pts[:, 0] <= hi[0]) & (pts[:, 1] >= lo[1])
+                & (pts[:, 1] <= hi[1]))
     x, y = pts[:, 0:1], pts[:, 1:2]
     a, b = poly, np.roll(poly, -1, axis=0)
     cond = (a[None, :, 1] > y) != (b[None, :, 1] > y)
@@ -57,6 +62,11 @@ def points_in_polygon(poly: np.ndarray, pts: np.ndarray) -> np.ndarray:
         xint = a[None, :, 0] + (y - a[None, :, 1]) * (b[None, :, 0] - a[None, :, 0]) / (
             b[None, :, 1] - a[None, :, 1])
     return (cond & (x < xint)).sum(axis=1) % 2 == 1
+
+
+def _axis_aligned(poly: np.ndarray) -> bool:
+    xs, ys = np.unique(poly[:, 0]), np.unique(poly[:, 1])
+    return len(xs) == 2 and len(ys) == 2
 
 
 class Pipeline:
