@@ -160,3 +160,40 @@ def test_sessions_use_only_the_configured_endpoints():
                         .zenoh_config(Config().zenoh).get_json("listen/endpoints"))
     assert listen == ["tcp/127.0.0.1:7447"]
     assert isinstance(zenoh.Config(), zenoh.Config)
+
+
+def test_service_watch_snapshot_and_relearn_commands(tmp_path):
+    """The whole service on loopback, driven by the client commands."""
+    import io
+
+    import cv2
+
+    from vision_server.cli import main
+    from vision_server.client import snapshot, watch
+    from vision_server.config import with_overrides
+    from vision_server.service import Service
+
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    model = tmp_path / "m.onnx"
+    model.write_bytes(fitted_model("default"))
+    cfg = with_overrides(Config(), {"zenoh.listen": [ep], "store.dir": str(tmp_path / "store"),
+                                    "model.path": str(model), "sim.fps": 30.0,
+                                    "sim.period_s": 1.0})
+    svc = Service(cfg)
+    svc.start()
+    try:
+        time.sleep(1.0)
+        out = io.StringIO()
+        assert watch(ep, cfg.prefix, seconds=1.5, out=out) == 0
+        text = out.getvalue()
+        assert "yellow" in text and "blue" in text and "fps" in text
+        png = tmp_path / "snap.png"
+        assert snapshot(ep, cfg.prefix, str(png)) == 0
+        assert cv2.imread(str(png)).shape == (480, 640, 3)
+        assert main(["status", "--connect", ep]) == 0
+        # no board on the field: the relearn is refused with its reason, exit status 1
+        assert main(["relearn", "--connect", ep, "--frames", "1"]) == 1
+        assert svc.daemon.pipeline.version == "test"  # the file's own version, unchanged
+    finally:
+        svc.stop()
