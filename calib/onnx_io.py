@@ -44,19 +44,17 @@ class _Graph:
         self._n += 1
         return f"{stem}_{self._n}"
 
-    def const(self, value, stem: str = "c") -> str:
-        arr = np.asarray(value, np.float64)
+    def _tensor(self, value, dtype, proto: int, stem: str) -> str:
+        arr = np.asarray(value, dtype)
         name = self._name(stem)
-        self.inits.append(helper.make_tensor(name, TensorProto.DOUBLE, arr.shape,
-                                             arr.ravel().tolist()))
+        self.inits.append(helper.make_tensor(name, proto, arr.shape, arr.ravel().tolist()))
         return name
 
+    def const(self, value, stem: str = "c") -> str:
+        return self._tensor(value, np.float64, TensorProto.DOUBLE, stem)
+
     def const_i64(self, value, stem: str = "i") -> str:
-        arr = np.asarray(value, np.int64)
-        name = self._name(stem)
-        self.inits.append(helper.make_tensor(name, TensorProto.INT64, arr.shape,
-                                             arr.ravel().tolist()))
-        return name
+        return self._tensor(value, np.int64, TensorProto.INT64, stem)
 
     def op(self, op_type: str, *inputs: str, **attrs) -> str:
         out = self._name(op_type.lower())
