@@ -14,8 +14,6 @@ from typing import Any
 
 import numpy as np
 
-from calib.errors import CalibError
-
 # OpenCV's order for the pinhole model's 12 coefficients (tilt terms excluded).
 PINHOLE_TERMS = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6", "s1", "s2", "s3", "s4")
 FISHEYE_TERMS = ("k1", "k2", "k3", "k4")
@@ -23,10 +21,6 @@ MODELS = ("pinhole", "fisheye")
 
 _NEWTON_STEPS = 30
 _NEWTON_TOL = 1e-14
-
-
-class NotInvertibleError(CalibError):
-    """A pixel has no ray: it lies where the lens model folds over or outside its domain."""
 
 
 def rotation_overhead(yaw_rad: float = 0.0, tilt_x_rad: float = 0.0,
@@ -340,13 +334,6 @@ class Camera:
             s = (np.asarray(z_cm, float) - c[2]) / d[..., 2]
         s = np.where(s > 0, s, np.nan)
         return c + s[..., None] * d
-
-    def require_backproject(self, px: np.ndarray, z_cm: float = 0.0) -> np.ndarray:
-        out = self.backproject(px, z_cm)
-        if np.isnan(out).any():
-            raise NotInvertibleError(f"{int(np.isnan(out[..., 0]).sum())} pixel(s) have no ray "
-                                     "onto the field plane in this camera model")
-        return out
 
     def in_image(self, px: np.ndarray, margin_px: float = 0.0) -> np.ndarray:
         px = np.asarray(px, float)

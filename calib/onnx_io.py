@@ -354,14 +354,6 @@ def save_onnx(mapper: Mapper, path: str | Path, version: str = "") -> Path:
     return path
 
 
-def read_metadata(data: bytes) -> dict[str, str]:
-    try:
-        model = onnx.load_from_string(data)
-    except Exception as e:  # onnx raises DecodeError and friends
-        raise ModelFileError(f"not an ONNX model: {e}") from None
-    return {p.key: p.value for p in model.metadata_props}
-
-
 class OnnxMapper(PlaneMapping):
     """A model file run by onnxruntime: `mapper(px, z_cm)` like the in-memory mappers."""
 
@@ -471,6 +463,3 @@ class OnnxMapper(PlaneMapping):
         except (KeyError, ValueError) as e:
             raise ModelFileError(f"{self.name}: no usable params metadata ({e})") from None
 
-
-def load_model(path: str | Path) -> OnnxMapper:
-    return OnnxMapper(path)

@@ -13,8 +13,6 @@ import math
 
 from calib.camera import Camera
 
-DEFAULT_DIST = (-0.30, 0.09, 0.001, 0.001)
-
 # (name, position (x, y) cm, height cm, rotation deg)
 TABLE1 = (
     ("A1", (0, 0), 240, 0), ("B1", (100, 0), 240, 0), ("C1", (0, -80), 240, 0),

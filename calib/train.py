@@ -315,7 +315,7 @@ def least_squares_lm(residual, p0: np.ndarray, *, max_iter: int = 200, step: flo
     p = np.asarray(p0, float).copy()
     n = p.size
 
-    def jac(pp, r0):
+    def jac(pp):
         cols = []
         for i in range(n):
             h = step * max(1.0, abs(pp[i]))
@@ -329,7 +329,7 @@ def least_squares_lm(residual, p0: np.ndarray, *, max_iter: int = 200, step: flo
     with threadpool_limits(limits=1, user_api="blas"):
         r = residual(p)
         f = float(r @ r)
-        j = jac(p, r)
+        j = jac(p)
         a, g = j.T @ j, j.T @ r
         mu = 1e-3 * float(np.max(np.diag(a)))
         nu = 2.0
@@ -350,7 +350,7 @@ def least_squares_lm(residual, p0: np.ndarray, *, max_iter: int = 200, step: flo
                 done = (f - f_new) <= tol * max(f, 1e-300) or np.linalg.norm(h) <= tol * (
                     np.linalg.norm(p) + tol)
                 p, f, r = p + h, f_new, r_new
-                j = jac(p, r)
+                j = jac(p)
                 a, g = j.T @ j, j.T @ r
                 mu *= max(1 / 3, 1 - (2 * rho - 1) ** 3)
                 nu = 2.0

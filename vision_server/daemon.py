@@ -60,7 +60,7 @@ class Daemon:
         self.notes: dict[str, str] = {}  # things the operator should know (status shows them)
         self.on_frame: list[Callable[[Frame, FrameResult], None]] = []
         self.done = threading.Event()
-        self.health = FrameHealth()
+        self.health = FrameHealth(stall_s=cfg.source.read_timeout_s)
         self.heartbeat = time.monotonic()  # the loop's last iteration (the watchdog's evidence)
 
     # --- lifecycle ----------------------------------------------------------------------

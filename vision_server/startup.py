@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from calib.board import detect_corners
+from calib.board import Correspondences, detect_corners
 from calib.errors import CalibError, ModelFileError
 from calib.mappers import fit_mapper
 from calib.onnx_io import OnnxMapper, to_onnx
@@ -25,9 +25,6 @@ def sim_model(cfg: Config, source, store: ModelStore):
     cam = world.camera
     yaw = _image_angle_of_x(cam)
     px = detect_corners(world.board_image(spec), spec, x_direction_deg=yaw, name="sim board")
-    ring = None
-    from calib.board import Correspondences
-
     ring = Correspondences(spec, px, (cam.width_px, cam.height_px), 1, 0.0).ring
     height = cfg.calibration.camera_height_cm or cam.center_cm[2]
     m = fit_mapper(cfg.calibration.model, px, spec.corners_cm(),

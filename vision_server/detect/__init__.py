@@ -108,7 +108,7 @@ class Detector:
         self._team_area_cm2 = tp.area_cm2
         self._id_area_cm2 = lp.area_cm2 * 2
         self._a_team, self._a_front = tp.centre[0], lp.centre[0]
-        self._lever_cm = self._a_front - self._a_team
+        self._lever_cm = lay.lever_cm
         self._team_rect = (tp.a_min, tp.a_max, tp.b_min, tp.b_max)
         self._front_rect = (lp.a_min, lp.a_max, lay.right_patch.b_min, lp.b_max)
         self.n_classes = len(colors.names)

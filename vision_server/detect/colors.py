@@ -13,7 +13,6 @@ import numpy as np
 from vision_server.config import ColorsConfig
 from vision_server.markers import MarkerLayout
 
-NONE = 0
 SEED_BIT = 0x80  # set on the classes that start a search: the team colours and the ball
 
 
@@ -66,6 +65,3 @@ class ColorTable:
         code = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_BGR2BGR565).view(np.uint16)
         out = np.take(self.lut, code[..., 0])
         return out if bgr.ndim == 3 else out.reshape(-1)
-
-    def name_of(self, class_id: int) -> str:
-        return self.names[class_id & ~SEED_BIT]
