@@ -23,6 +23,7 @@ import numpy as np
 
 from vision_server.config import DetectConfig
 from vision_server.detect.colors import SEED_BIT, ColorTable
+from vision_server.detect.windows import Windows
 from vision_server.markers import MarkerLayout
 
 GROW_ACROSS_PX = 0.8
@@ -197,12 +198,12 @@ class Detector:
         if balls is not None:
             half = max(half, int(math.ceil(float(balls[2].max()) * 1.6 + 2)))
             centres = np.concatenate([seeds_px, balls[0]])
-        batch = self._batch(bgr, centres, half)
+        win = Windows(bgr, centres, half, self.colors)
         robots, dropped = self._robots(seeds_px, np.array(seeds_cls, int), seeds_s,
-                                       [x[:r] for x in batch], seeds_alt)
+                                       win.rows(slice(0, r)), seeds_alt)
         ball = None
         if balls is not None:
-            ball = self._ball(balls, [x[r:] for x in batch], robots)
+            ball = self._ball(balls, win.rows(slice(r, None)), robots)
         return Detections(robots, ball, r + len(ball_cands), dropped)
 
     def _ball_candidates(self, cands: list):
@@ -217,13 +218,6 @@ class Detector:
         if not keep.any():
             return None
         return pts[keep], s[keep], r_px[keep]
-
-    def _batch(self, bgr: np.ndarray, centres: np.ndarray, half: int):
-        """Windows around `centres`, unmixed: (c1, c2, edge, alpha, u, v), each (W, P)."""
-        col, uu, vv, rid, inside, n = self._windows(bgr, centres, half)
-        c1, c2, edge, alpha = self._unmix(col, rid, inside, len(centres), n)
-        shape = (len(centres), n * n)
-        return tuple(x.reshape(shape) for x in (c1, c2, edge, alpha, uu, vv))
 
     def _split(self, cls, u, v, area, step, k, n) -> list[list[tuple[float, float]]]:
         """Ways to split a blob that holds n team patches: lists of n centres each."""
@@ -253,169 +247,54 @@ class Detector:
         _, _, cen = cv2.kmeans(pts, n, None, crit, 3, cv2.KMEANS_PP_CENTERS)
         return [[tuple(c) for c in cen]]
 
-    def _windows(self, bgr: np.ndarray, centres: np.ndarray, half: int):
-        """Pixels in a (2 half + 1)^2 window around each centre: colours (W * n, n, 3) (a
-        stack of windows, one image to OpenCV), coordinates (P,), the window each pixel
-        belongs to (P,), and whether it lies inside the image."""
-        h, w = bgr.shape[:2]
-        off = np.arange(-half, half + 1)
-        n = len(off)
-        cu = np.rint(centres[:, 0]).astype(int)
-        cv = np.rint(centres[:, 1]).astype(int)
-        col = np.empty((len(cu), n, n, 3), np.uint8)
-        border = []
-        for i, (u, v) in enumerate(zip((cu - half).tolist(), (cv - half).tolist(),
-                                       strict=True)):
-            if u >= 0 and v >= 0 and u + n <= w and v + n <= h:
-                col[i] = bgr[v:v + n, u:u + n]  # slicing: far cheaper than fancy indexing
-            else:
-                border.append(i)
-        uu = np.broadcast_to(cu[:, None, None] + off[None, None, :], (len(cu), n, n))
-        vv = np.broadcast_to(cv[:, None, None] + off[None, :, None], (len(cu), n, n))
-        if border:
-            b = np.array(border)
-            col[b] = bgr[np.clip(vv[b], 0, h - 1), np.clip(uu[b], 0, w - 1)]
-            inside = ((uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)).ravel()
-        else:
-            inside = None
-        rid = np.repeat(np.arange(len(cu)), n * n)
-        return (col.reshape(-1, n, 3), uu.ravel().astype(np.float32),
-                vv.ravel().astype(np.float32), rid, inside, n)
-
-    def _unmix(self, col: np.ndarray, rid: np.ndarray, inside: np.ndarray, n_win: int, n: int):
-        """Each pixel as a blend of two classes (c1, c2, whether they differ, the share alpha
-        of c1), by projecting its colour onto the line between the two classes' colours, as
-        measured on the window's pure pixels (a per-robot colour model: lighting and
-        compression shift colours away from the configured ones)."""
-        k = self.n_classes
-        cls = (self.colors.classify(col) & ~np.uint8(SEED_BIT)).astype(np.int32).ravel()
-        if inside is not None:
-            cls[~inside] = 0
-        col = col.reshape(-1, 3)
-        g = cls.reshape(n_win, n, n)
-        # Neighbour classes by shifted slices (np.pad costs more than all of this).
-        up, down, lt, rt = (np.empty_like(g) for _ in range(4))
-        up[:, 1:], up[:, :1] = g[:, :-1], g[:, :1]
-        down[:, :-1], down[:, -1:] = g[:, 1:], g[:, -1:]
-        lt[:, :, 1:], lt[:, :, :1] = g[:, :, :-1], g[:, :, :1]
-        rt[:, :, :-1], rt[:, :, -1:] = g[:, :, 1:], g[:, :, -1:]
-        nbrs = [x.ravel() for x in (up, down, lt, rt)]
-        pure = (nbrs[0] == cls) & (nbrs[1] == cls) & (nbrs[2] == cls) & (nbrs[3] == cls)
-        idx = rid * k + cls
-        colf = col.astype(np.float32)
-        # Mean colour of each class's pure pixels per window (bincount with the purity as a
-        # weight: no masked copies).
-        wpure = pure.astype(np.float64)
-        count = np.bincount(idx, weights=wpure, minlength=n_win * k)
-        mu = np.empty((n_win * k, 3), np.float32)
-        for c in range(3):
-            mu[:, c] = np.bincount(idx, weights=wpure * colf[:, c], minlength=n_win * k)
-        nominal = np.tile(self.colors.nominal_bgr.astype(np.float32), (n_win, 1))
-        have = count > 0
-        mu[have] /= count[have, None]
-        mu[~have] = nominal[~have]
-        # Unclassified pixels are blends at a marker's edge: their other end is the window's
-        # background (the carpet's colour there), not black.
-        bg = self.colors.background_id
-        mu[np.arange(n_win) * k] = mu[np.arange(n_win) * k + bg]
-        # Each pixel is a blend of two classes: its own and a differing 4-neighbour's, or the
-        # classes on either side of it (a yellow-cyan seam can read as a third colour, light
-        # green). Of these pairs, the one that explains its colour best (least residual off
-        # the line between the two colours) is taken, with the share alpha of the first.
-        # Only pixels with a differing neighbour can be blends: the rest are their own class.
-        e = np.flatnonzero(~pure)
-        ce = cls[e]
-        ne = [nb[e] for nb in nbrs]
-        base = rid[e] * k
-        col_e = colf[e]
-        # Colours and offsets gathered once per class taking part, then paired.
-        mu_c = [mu[base + ce]] + [mu[base + nb] for nb in ne]
-        offs = [col_e - m for m in mu_c[:1] + mu_c[1::2]]  # own, up, left (the pairs' first)
-        oo = [np.einsum("ij,ij->i", o, o) for o in offs]
-        pairs = [(0, 0, ce, ne[j], j + 1) for j in range(4)] + [
-            (1, 1, ne[0], ne[1], 2), (2, 3, ne[2], ne[3], 4)]
-        best_res = np.full(len(e), np.inf, np.float32)
-        c1e, c2e = ce.copy(), ce.copy()
-        ae = np.ones(len(e), np.float32)
-        for ia, ma, a_cls, b_cls, mb in pairs:
-            d = mu_c[ma] - mu_c[mb]
-            off = offs[ia]
-            dd = np.maximum(np.einsum("ij,ij->i", d, d), 1e-3)
-            od = np.einsum("ij,ij->i", off, d)
-            # colour = mu_b + t (mu_a - mu_b)  <=>  colour - mu_a = (t - 1) d
-            tm1 = np.clip(od / dd, -1.0, 0.0)  # t - 1
-            res = oo[ia] - 2 * tm1 * od + tm1 * tm1 * dd
-            better = (a_cls != b_cls) & (res < best_res)
-            best_res = np.where(better, res, best_res)
-            c1e = np.where(better, a_cls, c1e)
-            c2e = np.where(better, b_cls, c2e)
-            ae = np.where(better, tm1 + 1.0, ae)
-        c1, c2 = cls.copy(), cls.copy()
-        alpha = np.ones(len(cls), np.float32)
-        c1[e], c2[e], alpha[e] = c1e, c2e, ae
-        return c1, c2, c2 != c1, alpha
-
-    @staticmethod
-    def _weight(c1, c2, edge, alpha, k) -> np.ndarray:
-        """The share of each pixel covered by class k (k a scalar or per-pixel array)."""
-        return alpha * (c1 == k) + (1.0 - alpha) * ((c2 == k) & edge)
-
     def _robots(self, seeds: np.ndarray, seed_cls: np.ndarray, s: np.ndarray,
-                batch, alts: list | None = None) -> tuple[list[RobotObs], int]:
+                win: Windows, alts: list | None = None) -> tuple[list[RobotObs], int]:
         if len(seeds) == 0:
             return [], 0
         lay = self.layout
         r = len(seeds)
-        cls, partner, edge, alpha, uu, vv = batch
-        team_w = self._weight(cls, partner, edge, alpha, seed_cls[:, None])
-        id_ws = [self._weight(cls, partner, edge, alpha, k) for k in self.colors.id_ids]
-        id_all = sum(id_ws[1:], id_ws[0])
-        sp = s[:, None].astype(np.float32)
-
-        def centroid(w):
-            m0 = w.sum(1)
-            with np.errstate(invalid="ignore", divide="ignore"):
-                return np.c_[(w * uu).sum(1) / m0, (w * vv).sum(1) / m0], m0
+        team_w = win.weight(seed_cls[:, None].astype(np.uint8))
+        ids = np.array(self.colors.id_ids, np.uint8)[:, None, None]
+        id_ws = win.alpha * (win.c1 == ids) + win.beta * (win.c2 == ids)  # (n_ids, R, P)
+        id_all = id_ws.sum(0)
+        sp = s.astype(np.float32)
 
         # 0: the team patch's core around the seed, then the ID colour around that, pulled
         # towards its densest part (mean shift): a touching neighbour's ID squares are in the
         # first ring too, but they lose the second.
-        du, dv = uu - seeds[:, :1], vv - seeds[:, 1:]
-        t, _ = centroid(team_w * ((du * du + dv * dv) < (2.2 * sp) ** 2))
-        du, dv = uu - t[:, :1], vv - t[:, 1:]
-        f, _ = centroid(id_all * ((du * du + dv * dv) < ((self._lever_cm + lay.half * 0.9)
-                                                          * sp) ** 2))
+        _, t = win.sums(team_w * win.disk(seeds, 2.2 * sp))
+        _, f = win.sums(id_all * win.disk(t, (self._lever_cm + lay.half * 0.9) * sp))
         for radius_cm in (0.9 * lay.half * math.sqrt(2), 0.75 * lay.half * math.sqrt(2)):
-            du, dv = uu - f[:, :1], vv - f[:, 1:]
-            f_new, m0 = centroid(id_all * ((du * du + dv * dv) < (radius_cm * sp) ** 2))
+            m0, f_new = win.sums(id_all * win.disk(f, radius_cm * sp))
             f = np.where(m0[:, None] > 0, f_new, f)
         # 1, 2: oriented masks of the patches in the current pose (they keep touching robots
-        # apart); the second pass starts from the first's pose.
-        grow = 0.8 / sp  # a pixel's reach, in cm
-        grow_b = GROW_ACROSS_PX / sp
+        # apart); the second pass starts from the first's pose. The masks reach most of a
+        # pixel beyond the patch edges, for the partial pixels. (Ending them at the edges
+        # across the robot, where a touching neighbour's patch lies, was tried: it costs
+        # isolated robots more than it gives touching ones.)
+        grow = (0.8 / sp)[:, None]  # a pixel's reach, in cm
+        grow_b = (GROW_ACROSS_PX / sp)[:, None]
         a0, a1, b0, b1 = self._team_rect
         fa0, fa1, _, _ = self._front_rect
         for _ in range(2):
             axis = f - t
             ax = axis / np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-9)
-            c = t + (f - t) * (-self._a_team / self._lever_cm)
-            du, dv = uu - c[:, :1], vv - c[:, 1:]
-            axu, axv = ax[:, :1], ax[:, 1:]
-            a = (du * axu + dv * axv) / sp
-            b = (du * axv - dv * axu) / sp  # along the robot's left, as seen in the image
-            # The masks reach most of a pixel beyond the patch edges, for the partial pixels.
-            # (Ending them at the edges across the robot, where a touching neighbour's patch
-            # lies, was tried: it costs isolated robots more than it gives touching ones.)
-            in_b = (b >= b0 - grow_b) & (b <= b1 + grow_b)
-            team_mask = in_b & (a >= a0 - grow) & (a <= a1 + grow)
-            front_mask = in_b & (a >= fa0 - grow) & (a <= fa1 + grow)
-            t, team_area = centroid(team_w * team_mask)
-            f, id_area = centroid(id_all * front_mask)
+            c = t + axis * (-self._a_team / self._lever_cm)
+            # a along the robot, b to its left as seen in the image, in cm from c: both for
+            # every row in one product with the pixel offsets
+            dirs = np.concatenate([ax, np.c_[ax[:, 1], -ax[:, 0]]]) / np.tile(sp, 2)[:, None]
+            ab = dirs.astype(np.float32) @ win.duv - (
+                np.tile(c - win.centre, (2, 1)) * dirs).sum(1).astype(np.float32)[:, None]
+            a, b = ab[:r], ab[r:]
+            in_b = np.abs(b - (b0 + b1) / 2) <= (b1 - b0) / 2 + grow_b
+            team_mask = in_b & (np.abs(a - (a0 + a1) / 2) <= (a1 - a0) / 2 + grow)
+            front_mask = in_b & (np.abs(a - (fa0 + fa1) / 2) <= (fa1 - fa0) / 2 + grow)
+            team_area, t = win.sums(team_w * team_mask)
+            id_area, f = win.sums(id_all * front_mask)
         # Votes: each ID colour's weight inside the left and the right square.
         left = front_mask & (b > 0)
-        right = front_mask & ~left
-        votes_l = np.stack([(w * left).sum(1) for w in id_ws], 1)
-        votes_r = np.stack([(w * right).sum(1) for w in id_ws], 1)
+        votes_l = (id_ws * left).sum(2).T
+        votes_r = (id_ws * front_mask).sum(2).T - votes_l
         lever_px = np.linalg.norm(f - t, axis=1)
         with np.errstate(invalid="ignore", divide="ignore"):
             purity = np.minimum(votes_l.max(1) / votes_l.sum(1), votes_r.max(1) / votes_r.sum(1))
@@ -469,21 +348,18 @@ class Detector:
 
     # --- ball ----------------------------------------------------------------------------
 
-    def _ball(self, balls, batch, robots: list[RobotObs]) -> BallObs | None:
+    def _ball(self, balls, win: Windows, robots: list[RobotObs]) -> BallObs | None:
         pts, s, r_px = balls
         m = len(pts)
-        cls, partner, edge, alpha, uu, vv = batch
-        w = self._weight(cls, partner, edge, alpha, self.colors.ball_id)
-        du, dv = uu - pts[:, :1], vv - pts[:, 1:]
-        w = w * ((du * du + dv * dv) < (1.5 * r_px[:, None]) ** 2)
-        area = w.sum(1)
+        w = win.weight(np.uint8(self.colors.ball_id)) * win.disk(pts, 1.5 * r_px)
+        mo = win.moments2(w).astype(np.float64)
+        area = mo[:, 0]
         with np.errstate(invalid="ignore", divide="ignore"):
-            cu = (w * uu).sum(1) / area
-            cv_ = (w * vv).sum(1) / area
-            eu, ev = uu - cu[:, None], vv - cv_[:, None]
-            suu = (w * eu * eu).sum(1) / area
-            svv = (w * ev * ev).sum(1) / area
-            suv = (w * eu * ev).sum(1) / area
+            mu_ = mo[:, 1:3] / area[:, None]
+            suu = mo[:, 3] / area - mu_[:, 0] ** 2
+            svv = mo[:, 4] / area - mu_[:, 1] ** 2
+            suv = mo[:, 5] / area - mu_[:, 0] * mu_[:, 1]
+        cu, cv_ = win.centre[:, 0] + mu_[:, 0], win.centre[:, 1] + mu_[:, 1]
         # Roundness: the ratio of the second moments' eigenvalues (a seam is long and thin).
         tr, det = suu + svv, suu * svv - suv * suv
         disc = np.sqrt(np.maximum(tr * tr / 4 - det, 0))

@@ -1,0 +1,175 @@
+"""Full-resolution windows around candidates, unmixed into colour fractions.
+
+All windows have the same size, so a window is a row of a (W, P) matrix and every pixel's
+offset from its window's centre is shared: sums over a window (areas, centroids, moments) are
+one matrix product with the offsets. Everything is float32 and branch-free (no `np.where` or
+boolean indexing on random masks, which cost ten times an arithmetic pass here).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from vision_server.detect.colors import SEED_BIT, ColorTable
+
+CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+
+
+def _every(size: int, step: int, _cache: dict = {}) -> np.ndarray:  # noqa: B006 - a cache
+    """A boolean mask of every step-th index (cached: it only depends on the sizes)."""
+    key = (size, step)
+    if key not in _cache:
+        m = np.zeros(size, bool)
+        m[::step] = True
+        _cache.clear()
+        _cache[key] = m
+    return _cache[key]
+
+
+class Windows:
+    """(2 half + 1)^2 pixels around each centre, as colour fractions: each pixel is a blend of
+    class `c1` (share `alpha`) and class `c2` (share `beta` = 1 - alpha); c1 == c2 off edges."""
+
+    def __init__(self, bgr: np.ndarray, centres: np.ndarray, half: int, colors: ColorTable):
+        h, w = bgr.shape[:2]
+        n = 2 * half + 1
+        self.n, self.half = n, half
+        cu = np.rint(centres[:, 0]).astype(int)
+        cv = np.rint(centres[:, 1]).astype(int)
+        self.centre = np.stack([cu, cv], 1).astype(np.float32)  # (W, 2) pixels
+        nw = len(cu)
+        col = np.empty((nw, n, n, 3), np.uint8)
+        border = []
+        for i, (u, v) in enumerate(zip((cu - half).tolist(), (cv - half).tolist(),
+                                       strict=True)):
+            if u >= 0 and v >= 0 and u + n <= w and v + n <= h:
+                col[i] = bgr[v:v + n, u:u + n]  # slicing: far cheaper than fancy indexing
+            else:
+                border.append(i)
+        off = np.arange(-half, half + 1, dtype=np.float32)
+        du = np.broadcast_to(off[None, :], (n, n)).ravel()
+        dv = np.broadcast_to(off[:, None], (n, n)).ravel()
+        self.duv = np.stack([du, dv])  # (2, P)
+        self.r2 = du * du + dv * dv  # (P,)
+        # [1, du, dv]: one product gives a window's weight and its first moments.
+        self.m1 = np.stack([np.ones_like(du), du, dv], 1)  # (P, 3)
+        if border:
+            b = np.array(border)
+            vv = cv[b, None, None] + off[None, :, None].astype(int)
+            uu = cu[b, None, None] + off[None, None, :].astype(int)
+            col[b] = bgr[np.clip(vv, 0, h - 1), np.clip(uu, 0, w - 1)]
+        cls = (colors.classify(col.reshape(nw * n, n, 3)) & ~np.uint8(SEED_BIT)).reshape(
+            nw, n, n)
+        if border:
+            # Pixels beyond the image (clipped copies of its edge) are no class at all.
+            cls[b] *= ((vv >= 0) & (vv < h) & (uu >= 0) & (uu < w)).astype(np.uint8)
+        self.c1, self.c2, self.alpha = _unmix(col, cls, colors)
+        self.beta = 1.0 - self.alpha
+
+    def rows(self, sl: slice) -> Windows:
+        """The same windows restricted to rows `sl` (views, no copies)."""
+        out = object.__new__(Windows)
+        out.__dict__.update(self.__dict__)
+        for name in ("centre", "c1", "c2", "alpha", "beta"):
+            setattr(out, name, getattr(self, name)[sl])
+        return out
+
+    def moments2(self, w: np.ndarray) -> np.ndarray:
+        """(W, 6) sums of w times [1, du, dv, du^2, dv^2, du dv] (offsets from the centre)."""
+        du, dv = self.duv
+        return w @ np.stack([np.ones_like(du), du, dv, du * du, dv * dv, du * dv], 1)
+
+    def weight(self, k) -> np.ndarray:
+        """(W, P) share of each pixel covered by class k (a scalar, or a (W, 1) column)."""
+        return self.alpha * (self.c1 == k) + self.beta * (self.c2 == k)
+
+    def sums(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Weight and centroid (absolute pixels; NaN where the weight is 0) of each row."""
+        s = w @ self.m1
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return s[:, 0], self.centre + s[:, 1:] / s[:, :1]
+
+    def disk(self, c: np.ndarray, radius_px: np.ndarray) -> np.ndarray:
+        """(W, P) mask of the pixels within radius_px of c (absolute, one per row)."""
+        d = c - self.centre
+        # |p - d|^2 = |p|^2 - 2 p.d + |d|^2, one product for all rows
+        q = (-2.0 * d).astype(np.float32) @ self.duv + (
+            (d * d).sum(1) - radius_px * radius_px).astype(np.float32)[:, None]
+        return (q + self.r2) < 0
+
+
+def _unmix(col: np.ndarray, cls: np.ndarray, colors: ColorTable):
+    """Each pixel as a blend of two classes (c1, c2 and the share alpha of c1), by projecting
+    its colour onto the line between the two classes' colours as measured on the window's pure
+    pixels (a per-robot colour model: lighting and compression shift colours away from the
+    configured ones). The candidate pairs are the pixel's class with its smallest and its
+    largest differing 4-neighbour class, and those two neighbours with each other (a
+    yellow-cyan seam can read as a third colour, light green); the pair that explains its
+    colour best (least residual off the line) is taken. Pixels whose 4-neighbours all share
+    their class are pure."""
+    nw, n = cls.shape[:2]
+    k = len(colors.names)
+    # The windows as one image: a pixel's vertical neighbour across two windows' seam is of
+    # the other window, which only ever touches background rows far from any marker.
+    # Unclassified pixels are blends at a marker's edge: their other end is the window's
+    # background (the carpet), so they are counted as it.
+    bg = np.uint8(colors.background_id)
+    img = cls.reshape(nw * n, n)
+    img = img + (img == 0).view(np.uint8) * bg
+    lo_x, hi_x = cv2.erode(img, CROSS), cv2.dilate(img, CROSS)
+    flat = img.ravel()
+    pure = (lo_x == hi_x).ravel()
+    # Only blends with a marker colour matter (the carpet's own speckle never does): the
+    # pixels of a marker class or next to one. Classes 1..ball_id are the marker colours.
+    marker = ((img - np.uint8(1)) < np.uint8(colors.ball_id)).view(np.uint8)
+    e = np.flatnonzero(~pure & cv2.dilate(marker, CROSS).view(bool).ravel())
+    rid = np.repeat(np.arange(nw, dtype=np.int32) * k, n * n)
+    idx = rid + flat
+    colf = col.reshape(-1, 3)
+    # Mean colour of each class's pure pixels per window: every pure marker pixel and every
+    # fifth pure pixel of the rest (the background's means hardly change, and it is most
+    # of the window).
+    smp = np.flatnonzero(pure & (marker.ravel().view(bool) | _every(len(flat), 5)))
+    ix = idx[smp]
+    cs = colf[smp].T.astype(np.float32)
+    count = np.bincount(ix, minlength=nw * k)
+    mu = np.stack([np.bincount(ix, weights=cs[c], minlength=nw * k) for c in range(3)])
+    nominal = np.tile(colors.nominal_bgr.astype(np.float32), (nw, 1)).T
+    mu = np.where(count > 0, mu / np.maximum(count, 1), nominal).astype(np.float32)
+    own = flat[e]
+    pad = np.concatenate([flat[:n], flat, flat[-n:]])
+    ne = [pad[e], pad[e + 2 * n], pad[e + (n - 1)], pad[e + (n + 1)]]  # up, down, left, right
+    same = [(x == own).view(np.uint8) * np.uint8(255) for x in ne]
+    lo = np.minimum(np.minimum(ne[0] | same[0], ne[1] | same[1]),
+                    np.minimum(ne[2] | same[2], ne[3] | same[3]))  # a differing one exists
+    hi = np.maximum(np.maximum(ne[0] & ~same[0], ne[1] & ~same[1]),
+                    np.maximum(ne[2] & ~same[2], ne[3] & ~same[3]))
+    # The candidate pairs (first, second), stacked (Q, E) and fitted at once: the pixel's
+    # class with its smallest and its largest differing neighbour class, and the classes on
+    # either side of it (a yellow-cyan seam can read as a third colour, light green).
+    first = np.stack([own, own, ne[0], ne[2]])
+    second = np.stack([lo, hi, ne[1], ne[3]])
+    q = len(first)
+    re = rid[e]
+    ce = colf[e].T.astype(np.float32)  # (3, E): channels as contiguous rows
+    ia, ib = (re + first).ravel(), (re + second).ravel()
+    ma = [np.take(mu[c], ia).reshape(q, -1) for c in range(3)]
+    mb = [np.take(mu[c], ib).reshape(q, -1) for c in range(3)]
+    off = [ce[c] - ma[c] for c in range(3)]
+    d = [ma[c] - mb[c] for c in range(3)]
+    dd = np.maximum(d[0] * d[0] + d[1] * d[1] + d[2] * d[2], 1e-3)
+    od = off[0] * d[0] + off[1] * d[1] + off[2] * d[2]
+    # colour = mb + t (ma - mb)  <=>  colour - ma = (t - 1) d
+    tm1 = np.minimum(np.maximum(od / dd, -1.0), 0.0)  # t - 1
+    res = off[0] * off[0] + off[1] * off[1] + off[2] * off[2] - (2 * od - tm1 * dd) * tm1
+    res += (first == second) * np.float32(1e30)  # not a pair
+    j = res.argmin(0)[None]
+    c1e = np.take_along_axis(first, j, 0)[0]
+    c2e = np.take_along_axis(second, j, 0)[0]
+    ae = np.take_along_axis(tm1, j, 0)[0] + 1.0
+    c1, c2 = flat.copy(), flat.copy()
+    alpha = np.ones(len(flat), np.float32)
+    c1[e], c2[e], alpha[e] = c1e, c2e, ae
+    shape = (nw, n * n)
+    return c1.reshape(shape), c2.reshape(shape), alpha.reshape(shape)
