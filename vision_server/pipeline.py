@@ -47,12 +47,14 @@ def field_polygon(cfg: Config) -> np.ndarray:
     return np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]], float)
 
 
-def points_in_polygon(poly: np.ndarray, pts: np.ndarray) -> np.ndarray:
+def points_in_polygon(poly: np.ndarray, pts: np.ndarray, box: tuple | None = None) -> np.ndarray:
     """Even-odd test for each point (any simple polygon; an axis-aligned rectangle, the
-    default mask, by four comparisons)."""
+    default mask, by four comparisons, with its `box` (lo, hi) when the caller has it)."""
     pts = np.asarray(pts, float).reshape(-1, 2)
-    if len(poly) == 4 and _axis_aligned(poly):
-        lo, hi = poly.min(axis=0), poly.max(axis=0)
+    if box is None and len(poly) == 4 and _axis_aligned(poly):
+        box = poly.min(axis=0), poly.max(axis=0)
+    if box is not None:
+        lo, hi = box
         return ((pts[:, 0] >= lo[0]) & (pts[:, 0] <= hi[0]) & (pts[:, 1] >= lo[1])
                 & (pts[:, 1] <= hi[1]))
     x, y = pts[:, 0:1], pts[:, 1:2]
@@ -94,6 +96,8 @@ class Pipeline:
         self.layout = MarkerLayout.from_config(cfg.markers)
         self.colors = ColorTable.build(cfg.colors, self.layout)
         self.mask = field_polygon(cfg)
+        self._mask_box = ((self.mask.min(axis=0), self.mask.max(axis=0))
+                          if len(self.mask) == 4 and _axis_aligned(self.mask) else None)
         self.robot_z_cm = cfg.markers.robot_height_cm
         self.ball_z_cm = cfg.markers.ball_diameter_cm / 2
         self._image_size = None
@@ -158,7 +162,8 @@ class Pipeline:
         field = self.mapper(px, np.asarray(z))
         valid = self.mapper.valid(px) if hasattr(self.mapper, "valid") else np.ones(len(px),
                                                                                     bool)
-        inside = points_in_polygon(self.mask, field) & valid & np.isfinite(field).all(axis=1)
+        inside = (points_in_polygon(self.mask, field, self._mask_box) & valid
+                  & np.isfinite(field).all(axis=1))
         robots = []
         for i, o in enumerate(det.robots):
             c, r_, f_ = field[i], field[n + i], field[2 * n + i]

@@ -82,9 +82,10 @@ class ScaleMap:
         px = np.asarray(px, float).reshape(-1, 2)
         if self.grid is None:
             return np.full(len(px), self.default)
-        i = np.clip(np.rint(px[:, 1] * self._sy).astype(int), 0, self.grid.shape[0] - 1)
-        j = np.clip(np.rint(px[:, 0] * self._sx).astype(int), 0, self.grid.shape[1] - 1)
-        return self.grid[i, j]
+        # (np.clip costs ten times minimum and maximum on a few points)
+        i = np.minimum(np.maximum(np.rint(px[:, 1] * self._sy), 0), self.grid.shape[0] - 1)
+        j = np.minimum(np.maximum(np.rint(px[:, 0] * self._sx), 0), self.grid.shape[1] - 1)
+        return self.grid[i.astype(int), j.astype(int)]
 
     @property
     def known(self) -> bool:
@@ -264,9 +265,8 @@ class Detector:
         # first ring too, but they lose the second.
         _, t = win.sums(team_w * win.disk(seeds, 2.2 * sp))
         _, f = win.sums(id_all * win.disk(t, (self._lever_cm + lay.half * 0.9) * sp))
-        for radius_cm in (0.9 * lay.half * math.sqrt(2), 0.75 * lay.half * math.sqrt(2)):
-            m0, f_new = win.sums(id_all * win.disk(f, radius_cm * sp))
-            f = np.where(m0[:, None] > 0, f_new, f)
+        m0, f_new = win.sums(id_all * win.disk(f, 0.8 * lay.half * math.sqrt(2) * sp))
+        f = np.where(m0[:, None] > 0, f_new, f)
         # 1, 2: oriented masks of the patches in the current pose (they keep touching robots
         # apart); the second pass starts from the first's pose. The masks reach most of a
         # pixel beyond the patch edges, for the partial pixels. (Ending them at the edges
@@ -282,10 +282,13 @@ class Detector:
             c = t + axis * (-self._a_team / self._lever_cm)
             # a along the robot, b to its left as seen in the image, in cm from c: both for
             # every row in one product with the pixel offsets
-            dirs = np.concatenate([ax, np.c_[ax[:, 1], -ax[:, 0]]]) / np.tile(sp, 2)[:, None]
-            ab = dirs.astype(np.float32) @ win.duv - (
-                np.tile(c - win.centre, (2, 1)) * dirs).sum(1).astype(np.float32)[:, None]
-            a, b = ab[:r], ab[r:]
+            dirs = np.empty((2 * r, 2), np.float32)
+            dirs[:r] = ax / sp[:, None]
+            dirs[r:, 0], dirs[r:, 1] = dirs[:r, 1], -dirs[:r, 0]
+            rel = (c - win.centre).astype(np.float32)
+            ab = dirs @ win.duv
+            a = ab[:r] - (rel * dirs[:r]).sum(1)[:, None]
+            b = ab[r:] - (rel * dirs[r:]).sum(1)[:, None]
             in_b = np.abs(b - (b0 + b1) / 2) <= (b1 - b0) / 2 + grow_b
             team_mask = in_b & (np.abs(a - (a0 + a1) / 2) <= (a1 - a0) / 2 + grow)
             front_mask = in_b & (np.abs(a - (fa0 + fa1) / 2) <= (fa1 - fa0) / 2 + grow)
@@ -332,7 +335,8 @@ class Detector:
             cc = centre[idx]
             dist = np.linalg.norm(cc[:, None] - cc[None], axis=2) / s[idx][:, None]
             np.fill_diagonal(dist, np.inf)
-            for a_, b_ in zip(*np.nonzero(np.triu(dist < 0.75 * lay.size_cm)), strict=True):
+            close = dist < 0.75 * lay.size_cm
+            for a_, b_ in zip(*np.nonzero(np.triu(close)), strict=True) if close.any() else ():
                 ok[idx[a_ if conf[idx[a_]] < conf[idx[b_]] else b_]] = False
         out: list[RobotObs] = []
         keys: dict[tuple[str, int], int] = {}

@@ -8,6 +8,8 @@ boolean indexing on random masks, which cost ten times an arithmetic pass here).
 
 from __future__ import annotations
 
+import functools
+
 import cv2
 import numpy as np
 
@@ -25,6 +27,20 @@ def _every(size: int, step: int, _cache: dict = {}) -> np.ndarray:  # noqa: B006
         _cache.clear()
         _cache[key] = m
     return _cache[key]
+
+
+@functools.lru_cache(maxsize=8)
+def _offsets(half: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A window's pixel offsets from its centre: (2, P) du, dv; (P,) du^2 + dv^2; and
+    (P, 3) [1, du, dv], with which one product gives a window's weight and first moments."""
+    off = np.arange(-half, half + 1, dtype=np.float32)
+    n = len(off)
+    du = np.broadcast_to(off[None, :], (n, n)).ravel()
+    dv = np.broadcast_to(off[:, None], (n, n)).ravel()
+    out = np.stack([du, dv]), du * du + dv * dv, np.stack([np.ones_like(du), du, dv], 1)
+    for a in out:
+        a.flags.writeable = False
+    return out
 
 
 class Windows:
@@ -47,17 +63,12 @@ class Windows:
                 col[i] = bgr[v:v + n, u:u + n]  # slicing: far cheaper than fancy indexing
             else:
                 border.append(i)
-        off = np.arange(-half, half + 1, dtype=np.float32)
-        du = np.broadcast_to(off[None, :], (n, n)).ravel()
-        dv = np.broadcast_to(off[:, None], (n, n)).ravel()
-        self.duv = np.stack([du, dv])  # (2, P)
-        self.r2 = du * du + dv * dv  # (P,)
-        # [1, du, dv]: one product gives a window's weight and its first moments.
-        self.m1 = np.stack([np.ones_like(du), du, dv], 1)  # (P, 3)
+        off = np.arange(-half, half + 1)
+        self.duv, self.r2, self.m1 = _offsets(half)
         if border:
             b = np.array(border)
-            vv = cv[b, None, None] + off[None, :, None].astype(int)
-            uu = cu[b, None, None] + off[None, None, :].astype(int)
+            vv = cv[b, None, None] + off[None, :, None]
+            uu = cu[b, None, None] + off[None, None, :]
             col[b] = bgr[np.clip(vv, 0, h - 1), np.clip(uu, 0, w - 1)]
         cls = (colors.classify(col.reshape(nw * n, n, 3)) & ~np.uint8(SEED_BIT)).reshape(
             nw, n, n)
