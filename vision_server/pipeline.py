@@ -164,15 +164,17 @@ class Pipeline:
                                                                                     bool)
         inside = (points_in_polygon(self.mask, field, self._mask_box) & valid
                   & np.isfinite(field).all(axis=1))
+        # Plain floats from here on (numpy scalars cost more than the arithmetic).
+        rear, front = field[n:2 * n], field[2 * n:3 * n]
+        theta = np.arctan2(front[:, 1] - rear[:, 1], front[:, 0] - rear[:, 0]).tolist()
+        centre, ok = field[:n].tolist(), inside.tolist()
         robots = []
         for i, o in enumerate(det.robots):
-            c, r_, f_ = field[i], field[n + i], field[2 * n + i]
-            if not inside[i]:
+            if not ok[i]:
                 res.outside_mask += 1
                 continue
-            theta = math.atan2(f_[1] - r_[1], f_[0] - r_[0])
-            robots.append(Robot(o.team, o.id, float(c[0]), float(c[1]), theta, o.centre_px[0],
-                                o.centre_px[1], o.confidence))
+            robots.append(Robot(o.team, o.id, centre[i][0], centre[i][1], theta[i],
+                                o.centre_px[0], o.centre_px[1], o.confidence))
         res.robots = robots
         if det.ball is not None:
             if inside[-1]:

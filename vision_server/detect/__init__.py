@@ -105,6 +105,7 @@ class Detector:
         self.scale = scale
         self._last_ball: np.ndarray | None = None
         self._auto_scale = 0.0  # running px/cm estimate when there is no model
+        self._probe: float | None = None  # px/cm at the image's centre
         lay = layout
         tp, lp = lay.team_patch, lay.left_patch
         self._team_area_cm2 = tp.area_cm2
@@ -130,8 +131,10 @@ class Detector:
 
     def detect(self, bgr: np.ndarray) -> Detections:
         h, w = bgr.shape[:2]
-        probe = self.scale.at(np.array([[w / 2, h / 2]]))[0] if self.scale.known else (
-            self._auto_scale or 0.0)
+        if self._probe is None or not self.scale.known:
+            self._probe = self.scale.at(np.array([[w / 2, h / 2]]))[0] if self.scale.known else (
+                self._auto_scale or 0.0)
+        probe = self._probe
         top_px = self.layout.size_cm * probe if probe > 0 else 12.0
         step = int(max(1, min(8, top_px // 5)))
         # The coarse class map: BGR565 of the whole frame (cheap), looked up at every step-th
