@@ -29,12 +29,13 @@ def test_lossless_replay_accuracy(bench, camera, heading_limit_deg):
     assert s["balls_found"] == s["balls_true"] and s["ball_cm"]["mean"] <= 0.25, s
 
 
-def test_mjpg_replay_keeps_every_id(bench):
-    world, pipe = bench("default")
+@pytest.mark.parametrize("camera, seed", [("default", 0), ("h240-rot30", 3)])
+def test_mjpg_replay_keeps_every_id(bench, camera, seed):
+    world, pipe = bench(camera, {"sim.seed": seed})
     s = _accuracy(run_frames(world, pipe, range(0, 120, 8), encode=jpeg(80)))
     assert s["robots_found"] == s["robots_true"] and s["wrong_id"] == 0, s
-    # issue 4 asks 2 degrees; about 2.6 reached (4:2:0 chroma halves the ID squares' colour)
-    assert s["heading_deg"]["mean"] <= 3.0, s
+    assert s["phantom"] == 0 and s["ball_phantom"] == 0, s
+    assert s["heading_deg"]["mean"] <= 2.0, s
 
 
 def test_noise_and_motion_blur(bench):

@@ -301,6 +301,18 @@ class Detector:
         left = front_mask & (b > 0)
         votes_l = (id_ws * left).sum(2).T
         votes_r = (id_ws * front_mask).sum(2).T - votes_l
+        # Where the two squares differ in colour, the front point is the midpoint of each
+        # colour's own centroid, not their joint centroid: a colour that compression or
+        # lighting thins (magenta beside cyan) would pull the joint one sideways, and the
+        # heading with it. (The seam between them is unmixed, so each centroid is sub-pixel.)
+        kl, kr = np.argmax(votes_l, 1), np.argmax(votes_r, 1)
+        rows = np.arange(r)
+        # Each colour is taken in its own square and most of a pixel beyond the seam (a
+        # yellow-cyan seam that blurs into light green is then not counted as the other one).
+        m_l, f_l = win.sums(id_ws[kl, rows] * (front_mask & (b > -grow_b)))
+        m_r, f_r = win.sums(id_ws[kr, rows] * (front_mask & (b < grow_b)))
+        mid = ((kl != kr) & (m_l > 0) & (m_r > 0))[:, None]
+        f = np.where(mid, (f_l + f_r) / 2, f)
         lever_px = np.linalg.norm(f - t, axis=1)
         with np.errstate(invalid="ignore", divide="ignore"):
             purity = np.minimum(votes_l.max(1) / votes_l.sum(1), votes_r.max(1) / votes_r.sum(1))
