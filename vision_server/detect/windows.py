@@ -30,14 +30,17 @@ def _every(size: int, step: int, _cache: dict = {}) -> np.ndarray:  # noqa: B006
 
 
 @functools.lru_cache(maxsize=8)
-def _offsets(half: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A window's pixel offsets from its centre: (2, P) du, dv; (P,) du^2 + dv^2; and
-    (P, 3) [1, du, dv], with which one product gives a window's weight and first moments."""
+def _offsets(half: int) -> tuple[np.ndarray, ...]:
+    """A window's pixel offsets from its centre: (2, P) du, dv; (P,) du^2 + dv^2; (P, 3)
+    [1, du, dv], with which one product gives a window's weight and first moments; and (P, 6)
+    [1, du, dv, du^2, dv^2, du dv] for the second moments too."""
     off = np.arange(-half, half + 1, dtype=np.float32)
     n = len(off)
     du = np.broadcast_to(off[None, :], (n, n)).ravel()
     dv = np.broadcast_to(off[:, None], (n, n)).ravel()
-    out = np.stack([du, dv]), du * du + dv * dv, np.stack([np.ones_like(du), du, dv], 1)
+    one = np.ones_like(du)
+    out = (np.stack([du, dv]), du * du + dv * dv, np.stack([one, du, dv], 1),
+           np.stack([one, du, dv, du * du, dv * dv, du * dv], 1))
     for a in out:
         a.flags.writeable = False
     return out
@@ -51,9 +54,8 @@ class Windows:
         h, w = bgr.shape[:2]
         n = 2 * half + 1
         self.n, self.half = n, half
-        cu = np.rint(centres[:, 0]).astype(int)
-        cv = np.rint(centres[:, 1]).astype(int)
-        self.centre = np.stack([cu, cv], 1).astype(np.float32)  # (W, 2) pixels
+        self.centre = np.rint(centres).astype(np.float32)  # (W, 2) pixels
+        cu, cv = self.centre.T.astype(int)
         nw = len(cu)
         col = np.empty((nw, n, n, 3), np.uint8)
         border = []
@@ -64,7 +66,7 @@ class Windows:
             else:
                 border.append(i)
         off = np.arange(-half, half + 1)
-        self.duv, self.r2, self.m1 = _offsets(half)
+        self.duv, self.r2, self.m1, self._m2 = _offsets(half)
         if border:
             b = np.array(border)
             vv = cv[b, None, None] + off[None, :, None]
@@ -88,8 +90,7 @@ class Windows:
 
     def moments2(self, w: np.ndarray) -> np.ndarray:
         """(W, 6) sums of w times [1, du, dv, du^2, dv^2, du dv] (offsets from the centre)."""
-        du, dv = self.duv
-        return w @ np.stack([np.ones_like(du), du, dv, du * du, dv * dv, du * dv], 1)
+        return w @ self._m2
 
     def weight(self, k) -> np.ndarray:
         """(W, P) share of each pixel covered by class k (a scalar, or a (W, 1) column)."""
@@ -146,8 +147,9 @@ def _unmix(col: np.ndarray, cls: np.ndarray, colors: ColorTable):
     cs = colf[smp].T.astype(np.float32)
     count = np.bincount(ix, minlength=nw * k)
     mu = np.stack([np.bincount(ix, weights=cs[c], minlength=nw * k) for c in range(3)])
-    nominal = np.tile(colors.nominal_bgr.astype(np.float32), (nw, 1)).T
-    mu = np.where(count > 0, mu / np.maximum(count, 1), nominal).astype(np.float32)
+    nominal = colors.nominal_bgr.T.astype(np.float32)[:, None, :]  # (3, 1, k)
+    mu = np.where((count > 0).reshape(nw, k), (mu / np.maximum(count, 1)).reshape(3, nw, k),
+                  nominal).astype(np.float32).reshape(3, nw * k)
     own = flat[e]
     pad = np.concatenate([flat[:n], flat, flat[-n:]])
     ne = [pad[e], pad[e + 2 * n], pad[e + (n - 1)], pad[e + (n + 1)]]  # up, down, left, right
@@ -175,10 +177,9 @@ def _unmix(col: np.ndarray, cls: np.ndarray, colors: ColorTable):
     tm1 = np.minimum(np.maximum(od / dd, -1.0), 0.0)  # t - 1
     res = off[0] * off[0] + off[1] * off[1] + off[2] * off[2] - (2 * od - tm1 * dd) * tm1
     res += (first == second) * np.float32(1e30)  # not a pair
-    j = res.argmin(0)[None]
-    c1e = np.take_along_axis(first, j, 0)[0]
-    c2e = np.take_along_axis(second, j, 0)[0]
-    ae = np.take_along_axis(tm1, j, 0)[0] + 1.0
+    pick = res.argmin(0) * len(e) + np.arange(len(e))  # flat index of each best pair
+    c1e, c2e = first.ravel()[pick], second.ravel()[pick]
+    ae = tm1.ravel()[pick] + 1.0
     c1, c2 = flat.copy(), flat.copy()
     alpha = np.ones(len(flat), np.float32)
     c1[e], c2[e], alpha[e] = c1e, c2e, ae
