@@ -102,6 +102,81 @@ def format_pipeline(res: dict) -> str:
     return "\n".join(lines)
 
 
+# --- accuracy ---------------------------------------------------------------------------------
+
+# (label, camera, encoding, effects, config overrides): the scenes of issue 4's targets
+ACCURACY_SCENES = (
+    ("640x480 h240", "default", "", None, {}),
+    ("640x480 h200", "h200", "", None, {}),
+    ("640x480 h240 rot30", "h240-rot30", "", None, {}),
+    ("1280x1024", "1280x1024", "", None, {}),
+    ("640x480 MJPG q80", "default", "mjpg", None, {}),
+    ("640x480 rot30 MJPG q80", "h240-rot30", "mjpg", None, {}),
+    ("1280x1024 MJPG q80", "1280x1024", "mjpg", None, {}),
+    ("640x480 noise 6 + blur", "default", "", "blur", {"sim.speed_cm_s": 150.0}),
+)
+
+
+def _mjpg(img: np.ndarray, quality: int = 80) -> np.ndarray:
+    """What a USB webcam's MJPG stream does to a frame: JPEG with 4:2:0 chroma."""
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality,
+                                         cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
+                                         cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420])
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR)
+
+
+def run_accuracy_bench(frames: int = 15, seed: int = 0, progress=None) -> dict:
+    """The pipeline against the simulator's ground truth, per scene, with the model fitted
+    from the simulated chessboard of the same camera (its height given)."""
+    from calib.onnx_io import OnnxMapper
+    from vision_server.config import with_overrides
+    from vision_server.evaluate import Accuracy
+    from vision_server.pipeline import Pipeline
+    from vision_server.sim import SimWorld
+    from vision_server.sim.render import Effects
+
+    models: dict[str, bytes] = {}
+    rows = []
+    for label, camera, enc, fx, overrides in ACCURACY_SCENES:
+        cfg = with_overrides(Config(), {"sim.seed": seed, **overrides})
+        if camera not in models:
+            models[camera] = _model_for(camera, cfg)
+        world = SimWorld(cfg, setups.preset(camera))
+        pipe = Pipeline(cfg, OnnxMapper(models[camera]), "bench")
+        effects = Effects(noise_sigma=6.0, blur_px=0.7, exposure_s=0.008) if fx else None
+        acc = Accuracy()
+        for i in range(0, 8 * frames, 8):
+            img = world.frame(i, effects)
+            if enc:
+                img = _mjpg(img)
+            acc.add(pipe.process(Frame(i, float(i), img)), world.truth(i))
+        row = {"scene": label, **acc.summary()}
+        rows.append(row)
+        if progress:
+            progress(f"{label}: heading mean {row['heading_deg']['mean']:.2f} deg")
+    return {"frames": frames, "seed": seed, "rows": rows}
+
+
+def format_accuracy(res: dict) -> str:
+    def f(v, fmt="6.3f"):
+        return format(v, fmt) if v is not None else "   -  "
+
+    lines = [f"vision-server bench --accuracy: {res['frames']} frames per scene (seed "
+             f"{res['seed']}), model fitted from each camera's simulated chessboard", "",
+             f"{'scene':>24s} {'found':>9s} {'wrong id':>8s} {'phantom':>7s} "
+             f"{'pos mean':>8s} {'pos max':>7s} {'head mean':>9s} {'head p95':>8s} "
+             f"{'ball mean':>9s}",
+             f"{'':>24s} {'':>9s} {'':>8s} {'':>7s} {'cm':>8s} {'cm':>7s} {'deg':>9s} "
+             f"{'deg':>8s} {'cm':>9s}"]
+    for r in res["rows"]:
+        found = f"{r['robots_found']}/{r['robots_true']}"
+        lines.append(f"{r['scene']:>24s} {found:>9s} {r['wrong_id']:8d} "
+                     f"{r['phantom'] + r['ball_phantom']:7d} {f(r['position_cm']['mean'], '8.3f')} "
+                     f"{f(r['position_cm']['max'], '7.3f')} {f(r['heading_deg']['mean'], '9.2f')} "
+                     f"{f(r['heading_deg']['p95'], '8.2f')} {f(r['ball_cm']['mean'], '9.3f')}")
+    return "\n".join(lines)
+
+
 # --- latency ----------------------------------------------------------------------------------
 
 def free_port() -> int:

@@ -266,7 +266,8 @@ def cmd_status(args) -> int:
 
 
 def _add_bench(sub) -> None:
-    p = sub.add_parser("bench", help="pipeline time against BGR2HSV; --latency; --soak N")
+    p = sub.add_parser("bench", help="pipeline time against BGR2HSV; --accuracy; --latency; "
+                       "--soak N; --relearn")
     _common(p)
     p.add_argument("--frames", type=int, default=20, help="frames per resolution")
     p.add_argument("--resolutions", default="640x480,1280x1024,1920x1080")
@@ -277,6 +278,9 @@ def _add_bench(sub) -> None:
                    help="N frames through the whole daemon: fps over time and memory")
     p.add_argument("--relearn", action="store_true",
                    help="time from a relearn request to the new model in use, frames dropped")
+    p.add_argument("--accuracy", action="store_true",
+                   help="positions, headings and ids against the simulator's ground truth")
+    p.add_argument("--seed", type=int, default=0, help="--accuracy: the scenes' random seed")
     p.add_argument("--json", help="write the results here")
     p.set_defaults(func=cmd_bench)
 
@@ -291,6 +295,9 @@ def cmd_bench(args) -> int:
     if args.relearn:
         res = bench.run_relearn_bench(3, 60.0, say)
         print(bench.format_relearn(res))
+    elif args.accuracy:
+        res = bench.run_accuracy_bench(args.frames if args.frames != 20 else 15, args.seed, say)
+        print(bench.format_accuracy(res))
     elif args.soak:
         from vision_server.soak import format_soak, run_soak
 

@@ -43,3 +43,13 @@ def test_noise_and_motion_blur(bench):
     s = _accuracy(run_frames(world, pipe, range(0, 120, 8),
                              Effects(noise_sigma=6.0, blur_px=0.7, exposure_s=0.008)))
     assert s["found_fraction"] >= 0.99 and s["wrong_id"] == 0, s
+
+
+def test_accuracy_bench_prints_every_scene():
+    from vision_server.bench import ACCURACY_SCENES, format_accuracy, run_accuracy_bench
+
+    res = run_accuracy_bench(frames=1, seed=1)
+    table = format_accuracy(res)
+    assert [r["scene"] for r in res["rows"]] == [s[0] for s in ACCURACY_SCENES]
+    for r in res["rows"]:
+        assert r["scene"] in table and r["robots_true"] == 11 and r["wrong_id"] == 0
