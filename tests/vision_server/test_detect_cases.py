@@ -65,7 +65,7 @@ def test_robots_touching_each_other(name):
     for r in robots:
         g = got[(r.team, r.id)]
         # A neighbour's patches pull a pose by up to a centimetre, and the heading by up to
-        # about 17 degrees when the robots touch side by side (apart: 0.35 degrees mean).
+        # about 12 degrees when the robots touch side by side (apart: 0.33 degrees mean).
         assert math.hypot(g.x_cm - r.x_cm, g.y_cm - r.y_cm) < 1.0
         e = (g.theta_rad - r.theta_rad + math.pi) % (2 * math.pi) - math.pi
         assert abs(math.degrees(e)) < 20
