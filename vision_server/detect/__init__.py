@@ -6,8 +6,9 @@
 2. All robot windows at full resolution in one batch: colour classes, then colour fractions
    per pixel (each pixel unmixed between its class and its neighbour's, with colours measured
    in the same window), so centroids are sub-pixel and blended seams do not read as a third
-   colour. The marker's pose is refined inside oriented masks of its own patches, which keeps
-   touching robots apart, and each ID colour is voted inside its own front square.
+   colour (`windows`). The marker's pose is refined inside oriented masks of its own patches,
+   which keeps touching robots apart; each ID colour is voted inside its own front square, and
+   the front point is the midpoint of the two squares' own centroids.
 3. The ball: the best orange candidate by size, roundness and continuity with the last frame.
 
 Everything here is in pixels; `pipeline` maps the results to the field.

@@ -18,15 +18,13 @@ from vision_server.detect.colors import SEED_BIT, ColorTable
 CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 
 
-def _every(size: int, step: int, _cache: dict = {}) -> np.ndarray:  # noqa: B006 - a cache
+@functools.lru_cache(maxsize=4)
+def _every(size: int, step: int) -> np.ndarray:
     """A boolean mask of every step-th index (cached: it only depends on the sizes)."""
-    key = (size, step)
-    if key not in _cache:
-        m = np.zeros(size, bool)
-        m[::step] = True
-        _cache.clear()
-        _cache[key] = m
-    return _cache[key]
+    m = np.zeros(size, bool)
+    m[::step] = True
+    m.flags.writeable = False
+    return m
 
 
 @functools.lru_cache(maxsize=8)
@@ -115,11 +113,9 @@ def _unmix(col: np.ndarray, cls: np.ndarray, colors: ColorTable):
     """Each pixel as a blend of two classes (c1, c2 and the share alpha of c1), by projecting
     its colour onto the line between the two classes' colours as measured on the window's pure
     pixels (a per-robot colour model: lighting and compression shift colours away from the
-    configured ones). The candidate pairs are the pixel's class with its smallest and its
-    largest differing 4-neighbour class, and those two neighbours with each other (a
-    yellow-cyan seam can read as a third colour, light green); the pair that explains its
-    colour best (least residual off the line) is taken. Pixels whose 4-neighbours all share
-    their class are pure."""
+    configured ones). Of the candidate pairs (below), the one that explains the colour best
+    (least residual off the line) is taken. Only pixels next to a different class, with a
+    marker colour among them, are unmixed; the rest are pure."""
     nw, n = cls.shape[:2]
     k = len(colors.names)
     # The windows as one image: a pixel's vertical neighbour across two windows' seam is of
