@@ -280,6 +280,12 @@ class Detector:
         grow_b = (GROW_ACROSS_PX / sp)[:, None]
         a0, a1, b0, b1 = self._team_rect
         fa0, fa1, _, _ = self._front_rect
+        # The team patch and the front half as one stack (2, R, P): weights, masks and sums
+        # for both in each call.
+        stacked = np.stack([team_w, id_all])
+        a_mid = np.array([a0 + a1, fa0 + fa1], np.float32)[:, None, None] / 2
+        a_half = np.array([a1 - a0, fa1 - fa0], np.float32)[:, None, None] / 2 + grow
+        b_mid, b_half = (b0 + b1) / 2, (b1 - b0) / 2 + grow_b
         for _ in range(2):
             axis = f - t
             ax = axis / np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-9)
@@ -293,11 +299,9 @@ class Detector:
             ab = dirs @ win.duv
             a = ab[:r] - (rel * dirs[:r]).sum(1)[:, None]
             b = ab[r:] - (rel * dirs[r:]).sum(1)[:, None]
-            in_b = np.abs(b - (b0 + b1) / 2) <= (b1 - b0) / 2 + grow_b
-            team_mask = in_b & (np.abs(a - (a0 + a1) / 2) <= (a1 - a0) / 2 + grow)
-            front_mask = in_b & (np.abs(a - (fa0 + fa1) / 2) <= (fa1 - fa0) / 2 + grow)
-            team_area, t = win.sums(team_w * team_mask)
-            id_area, f = win.sums(id_all * front_mask)
+            masks = (np.abs(a - a_mid) <= a_half) & (np.abs(b - b_mid) <= b_half)
+            (team_area, id_area), (t, f) = win.sums(stacked * masks)
+        front_mask = masks[1]
         # Votes: each ID colour's weight inside the left and the right square.
         left = front_mask & (b > 0)
         votes_l = (id_ws * left).sum(2).T
@@ -310,8 +314,9 @@ class Detector:
         rows = np.arange(r)
         # Each colour is taken in its own square and most of a pixel beyond the seam (a
         # yellow-cyan seam that blurs into light green is then not counted as the other one).
-        m_l, f_l = win.sums(id_ws[kl, rows] * (front_mask & (b > -grow_b)))
-        m_r, f_r = win.sums(id_ws[kr, rows] * (front_mask & (b < grow_b)))
+        (m_l, m_r), (f_l, f_r) = win.sums(np.stack([
+            id_ws[kl, rows] * (front_mask & (b > -grow_b)),
+            id_ws[kr, rows] * (front_mask & (b < grow_b))]))
         mid = ((kl != kr) & (m_l > 0) & (m_r > 0))[:, None]
         f = np.where(mid, (f_l + f_r) / 2, f)
         lever_px = np.linalg.norm(f - t, axis=1)

@@ -16,6 +16,10 @@ import numpy as np
 from vision_server.detect.colors import SEED_BIT, ColorTable
 
 CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+# A pixel's 4-neighbours in the windows' image padded by a row above and below, as multiples
+# of the row length plus a column offset: up, down, left, right.
+_NEIGHBOURS = np.array([0, 2, 1, 1])[:, None]
+_NEIGHBOURS_1 = np.array([0, 0, -1, 1])[:, None]
 
 
 @functools.lru_cache(maxsize=4)
@@ -95,10 +99,11 @@ class Windows:
         return self.alpha * (self.c1 == k) + self.beta * (self.c2 == k)
 
     def sums(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Weight and centroid (absolute pixels; NaN where the weight is 0) of each row."""
+        """Weight and centroid (absolute pixels; NaN where the weight is 0) of each row of w,
+        (W, P) or stacked (G, W, P)."""
         s = w @ self.m1
         with np.errstate(invalid="ignore", divide="ignore"):
-            return s[:, 0], self.centre + s[:, 1:] / s[:, :1]
+            return s[..., 0], self.centre + s[..., 1:] / s[..., :1]
 
     def disk(self, c: np.ndarray, radius_px: np.ndarray) -> np.ndarray:
         """(W, P) mask of the pixels within radius_px of c (absolute, one per row)."""
@@ -148,30 +153,25 @@ def _unmix(col: np.ndarray, cls: np.ndarray, colors: ColorTable):
                   nominal).astype(np.float32).reshape(3, nw * k)
     own = flat[e]
     pad = np.concatenate([flat[:n], flat, flat[-n:]])
-    ne = [pad[e], pad[e + 2 * n], pad[e + (n - 1)], pad[e + (n + 1)]]  # up, down, left, right
-    same = [(x == own).view(np.uint8) * np.uint8(255) for x in ne]
-    lo = np.minimum(np.minimum(ne[0] | same[0], ne[1] | same[1]),
-                    np.minimum(ne[2] | same[2], ne[3] | same[3]))  # a differing one exists
-    hi = np.maximum(np.maximum(ne[0] & ~same[0], ne[1] & ~same[1]),
-                    np.maximum(ne[2] & ~same[2], ne[3] & ~same[3]))
+    nb = pad[e + _NEIGHBOURS * n + _NEIGHBOURS_1]  # (4, E): up, down, left, right
+    same = (nb == own).view(np.uint8) * np.uint8(255)
+    lo = (nb | same).min(0)  # the smallest differing neighbour class (one exists)
+    hi = (nb & ~same).max(0)  # the largest (0 when there is one only: then lo == hi)
     # The candidate pairs (first, second), stacked (Q, E) and fitted at once: the pixel's
     # class with its smallest and its largest differing neighbour class, and the classes on
     # either side of it (a yellow-cyan seam can read as a third colour, light green).
-    first = np.stack([own, own, ne[0], ne[2]])
-    second = np.stack([lo, hi, ne[1], ne[3]])
-    q = len(first)
+    first = np.stack([own, own, nb[0], nb[2]])
+    second = np.stack([lo, hi, nb[1], nb[3]])
     re = rid[e]
-    ce = colf[e].T.astype(np.float32)  # (3, E): channels as contiguous rows
-    ia, ib = (re + first).ravel(), (re + second).ravel()
-    ma = [np.take(mu[c], ia).reshape(q, -1) for c in range(3)]
-    mb = [np.take(mu[c], ib).reshape(q, -1) for c in range(3)]
-    off = [ce[c] - ma[c] for c in range(3)]
-    d = [ma[c] - mb[c] for c in range(3)]
-    dd = np.maximum(d[0] * d[0] + d[1] * d[1] + d[2] * d[2], 1e-3)
-    od = off[0] * d[0] + off[1] * d[1] + off[2] * d[2]
+    ce = colf[e].T.astype(np.float32)[:, None, :]  # (3, 1, E): channels as contiguous rows
+    ma = np.take(mu, re + first, axis=1)  # (3, Q, E) the pairs' colours
+    mb = np.take(mu, re + second, axis=1)
+    off, d = ce - ma, ma - mb
+    dd = np.maximum((d * d).sum(0), 1e-3)
+    od = (off * d).sum(0)
     # colour = mb + t (ma - mb)  <=>  colour - ma = (t - 1) d
     tm1 = np.minimum(np.maximum(od / dd, -1.0), 0.0)  # t - 1
-    res = off[0] * off[0] + off[1] * off[1] + off[2] * off[2] - (2 * od - tm1 * dd) * tm1
+    res = (off * off).sum(0) - (2 * od - tm1 * dd) * tm1
     res += (first == second) * np.float32(1e30)  # not a pair
     pick = res.argmin(0) * len(e) + np.arange(len(e))  # flat index of each best pair
     c1e, c2e = first.ravel()[pick], second.ravel()[pick]
