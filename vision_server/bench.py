@@ -6,6 +6,7 @@ process on loopback."""
 from __future__ import annotations
 
 import json
+import math
 import multiprocessing
 import socket
 import statistics
@@ -47,7 +48,7 @@ def _model_for(camera: str, cfg: Config) -> bytes:
     return to_onnx(m, version="bench").SerializeToString()
 
 
-def run_pipeline_bench(frames: int = 20, repeats: int = 5, resolutions=RESOLUTIONS,
+def run_pipeline_bench(frames: int = 20, repeats: int = 10, resolutions=RESOLUTIONS,
                        progress=None) -> dict:
     """Per resolution: scenes of 11 robots and a ball, the model fitted from the camera's own
     board; per-stage and total time per frame, frames per second, and the ratio of the total to
@@ -68,16 +69,19 @@ def run_pipeline_bench(frames: int = 20, repeats: int = 5, resolutions=RESOLUTIO
         for i, img in enumerate(imgs):
             f = Frame(i, 0.0, img)
             pipe.process(f)  # warm: the scale map and buffers
-            best = None
+            # The two measured in turns, the best of each: a slow phase of this shared
+            # machine then hits both alike instead of one of them.
+            best, best_hsv = None, math.inf
             for _ in range(repeats):
                 r = pipe.process(f)
                 if best is None or r.times.total_s < best.times.total_s:
                     best = r
+                best_hsv = min(best_hsv, _median_time(
+                    lambda img=img: cv2.cvtColor(img, cv2.COLOR_BGR2HSV), 3))
             det.append(best.times.detect_s)
             mp.append(best.times.map_s)
             tot.append(best.times.total_s)
-            hsv.append(min(_median_time(lambda img=img: cv2.cvtColor(img, cv2.COLOR_BGR2HSV), 3)
-                           for _ in range(repeats)))
+            hsv.append(best_hsv)
         row = {"resolution": label, "robots": len(world.truth(0)["robots"]),
                "detect_ms": 1e3 * statistics.median(det), "map_ms": 1e3 * statistics.median(mp),
                "total_ms": 1e3 * statistics.median(tot), "hsv_ms": 1e3 * statistics.median(hsv)}

@@ -308,7 +308,7 @@ def cmd_bench(args) -> int:
         print(bench.format_latency(res))
     else:
         wanted = args.resolutions.split(",")
-        res = bench.run_pipeline_bench(args.frames, 5, [r for r in bench.RESOLUTIONS
+        res = bench.run_pipeline_bench(args.frames, 10, [r for r in bench.RESOLUTIONS
                                                         if r[0] in wanted], say)
         print(bench.format_pipeline(res))
     if args.json:
