@@ -375,7 +375,6 @@ class Detector:
 
     def _ball(self, balls, win: Windows, robots: list[RobotObs]) -> BallObs | None:
         pts, s, r_px = balls
-        m = len(pts)
         w = win.weight(np.uint8(self.colors.ball_id)) * win.disk(pts, 1.5 * r_px)
         mo = win.moments2(w).astype(np.float64)
         area = mo[:, 0]
@@ -391,25 +390,22 @@ class Detector:
         with np.errstate(invalid="ignore", divide="ignore"):
             roundness = (tr / 2 - disc) / (tr / 2 + disc)
             ratio = area / (math.pi * r_px ** 2)
-        robot_c = np.array([o.centre_px for o in robots]).reshape(-1, 2)
-        robot_s = self._px_per_cm(robot_c, np.zeros(0)) if len(robots) else np.zeros(0)
-        best, best_score = None, 0.0
-        for i in range(m):
-            if not (np.isfinite(cu[i]) and self.cfg.ball_min_fraction <= ratio[i]
-                    <= self.cfg.ball_max_fraction and roundness[i] >= 0.35):
-                continue
-            c = np.array([cu[i], cv_[i]])
+            score = np.minimum(ratio, 1 / ratio) * np.minimum(1.0, roundness / 0.7)
+        ok = (np.isfinite(cu) & (ratio >= self.cfg.ball_min_fraction)
+              & (ratio <= self.cfg.ball_max_fraction) & (roundness >= 0.35))
+        c = np.stack([cu, cv_], 1)
+        if robots:
             # Orange on a robot's top is a misread marker, not the ball.
-            if len(robot_c) and np.any(np.linalg.norm(robot_c - c, axis=1)
-                                       < self.layout.half * robot_s):
-                continue
-            score = min(ratio[i], 1 / ratio[i]) * min(1.0, roundness[i] / 0.7)
-            if self._last_ball is not None:
-                jump_cm = float(np.linalg.norm(c - self._last_ball)) / max(s[i], 1e-9)
-                score *= 1.0 / (1.0 + jump_cm / 50.0)
-            if score > best_score:
-                best, best_score = i, score
-        if best is None:
+            robot_c = np.array([o.centre_px for o in robots])
+            d_px = np.linalg.norm(c[:, None] - robot_c[None], axis=2)
+            ok &= ~(d_px < self.layout.half * s[:, None]).any(axis=1)
+        if self._last_ball is not None:
+            jump_cm = np.linalg.norm(c - self._last_ball, axis=1) / np.maximum(s, 1e-9)
+            score = score / (1.0 + jump_cm / 50.0)
+        score = np.where(ok, score, 0.0)
+        best = int(np.argmax(score))
+        best_score = float(score[best])
+        if not best_score > 0:
             return None
         self._last_ball = np.array([cu[best], cv_[best]])
         return BallObs((float(cu[best]), float(cv_[best])), float(min(1.0, best_score)))
