@@ -102,7 +102,8 @@ def test_robot_at_the_image_edge():
     x_edge = float(cam.backproject(np.array([[0.0, 239.5]]), 7.5)[0, 0])
     assert -100 < x_edge < -60
     robots = [RobotState("yellow", 3, x_edge + 1.0, 0.0, 0.4),   # half out of view
-              RobotState("blue", 6, x_edge + 25.0, 10.0, 1.0)]
+              RobotState("blue", 6, x_edge + 25.0, 10.0, 1.0),
+              RobotState("yellow", 5, x_edge + 5.5, -30.0, 1.57)]  # whole, window is not
     world = SimWorld(Config(), cam, Scene.fixed(LAYOUT, robots, None))
     spec = BoardSpec(15, 11, 10.0, (-70.0, 50.0))  # a board this view sees whole
     px = cam.project(spec.corners_cm())
@@ -113,7 +114,10 @@ def test_robot_at_the_image_edge():
     res = pipe.process(Frame(0, 0.0, world.frame(0)))
     keys = _by_key(res)
     assert ("yellow", 3) not in keys  # half a marker is not guessed at
-    assert ("blue", 6) in keys and len(keys) == 1
+    assert set(keys) == {("blue", 6), ("yellow", 5)}
+    near = keys[("yellow", 5)]  # its window reaches beyond the image: nothing read there
+    assert math.hypot(near.x_cm - robots[2].x_cm, near.y_cm - robots[2].y_cm) < 0.1
+    assert abs(near.theta_rad - robots[2].theta_rad) < math.radians(1.0)
 
 
 def test_nothing_published_on_an_empty_field():

@@ -73,12 +73,14 @@ class Windows:
             b = np.array(border)
             vv = cv[b, None, None] + off[None, :, None]
             uu = cu[b, None, None] + off[None, None, :]
-            col[b] = bgr[np.clip(vv, 0, h - 1), np.clip(uu, 0, w - 1)]
+            part = bgr[np.clip(vv, 0, h - 1), np.clip(uu, 0, w - 1)]
+            # Pixels beyond the image are the configured carpet: a clipped copy of the edge
+            # would read as more of whatever marker touches it.
+            part[(vv < 0) | (vv >= h) | (uu < 0) | (uu >= w)] = colors.nominal_bgr[
+                colors.background_id]
+            col[b] = part
         cls = (colors.classify(col.reshape(nw * n, n, 3)) & ~np.uint8(SEED_BIT)).reshape(
             nw, n, n)
-        if border:
-            # Pixels beyond the image (clipped copies of its edge) are no class at all.
-            cls[b] *= ((vv >= 0) & (vv < h) & (uu >= 0) & (uu < w)).astype(np.uint8)
         self.c1, self.c2, self.alpha = _unmix(col, cls, colors)
         self.beta = 1.0 - self.alpha
 
