@@ -32,20 +32,13 @@ def _median_time(fn, repeats: int) -> float:
 
 
 def _model_for(camera: str, cfg: Config) -> bytes:
-    from calib.board import BoardSpec, Correspondences, detect_corners
-    from calib.mappers import fit_mapper
+    """The model a user would fit for this camera preset, as ONNX bytes."""
     from calib.onnx_io import to_onnx
     from vision_server.sim import SimWorld
-    from vision_server.startup import _image_angle_of_x
+    from vision_server.startup import fit_sim_mapper
 
-    cam = setups.preset(camera)
-    world = SimWorld(cfg, cam)
-    spec = BoardSpec()
-    px = detect_corners(world.board_image(spec), spec, x_direction_deg=_image_angle_of_x(cam))
-    ring = Correspondences(spec, px, (cam.width_px, cam.height_px), 1, 0.0).ring
-    m = fit_mapper("hybrid", px, spec.corners_cm(), image_size=(cam.width_px, cam.height_px),
-                   camera_height_cm=cam.center_cm[2], ring=ring)
-    return to_onnx(m, version="bench").SerializeToString()
+    world = SimWorld(cfg, setups.preset(camera))
+    return to_onnx(fit_sim_mapper(cfg, world), version="bench").SerializeToString()
 
 
 def run_pipeline_bench(frames: int = 20, repeats: int = 10, resolutions=RESOLUTIONS,

@@ -15,24 +15,27 @@ from vision_server.store import ModelStore, StoreError
 log = logging.getLogger(__name__)
 
 
-def sim_model(cfg: Config, source, store: ModelStore):
-    """A model fitted from the simulated chessboard of the simulated camera, with its true
-    height as the measured one (as a user who measured it would), stored as a new version."""
+def fit_sim_mapper(cfg: Config, world, kind: str = ""):
+    """A mapper (`kind`, else the configured one) fitted from the simulated chessboard of
+    `world`'s camera, with its true height as the measured one (as a user who measured it
+    would), unless the configuration gives one."""
     from vision_server.sim import board_spec
 
-    world = source.world
     spec = board_spec(cfg)
     cam = world.camera
     yaw = _image_angle_of_x(cam)
     px = detect_corners(world.board_image(spec), spec, x_direction_deg=yaw, name="sim board")
     ring = Correspondences(spec, px, (cam.width_px, cam.height_px), 1, 0.0).ring
     height = cfg.calibration.camera_height_cm or cam.center_cm[2]
-    m = fit_mapper(cfg.calibration.model, px, spec.corners_cm(),
-                   image_size=(cam.width_px, cam.height_px), camera_height_cm=height, ring=ring,
-                   board=f"{spec.size_text} @ {spec.square_cm:g} cm (simulated)",
-                   seed=cfg.calibration.seed)
-    loaded = store.put(to_onnx(m).SerializeToString())
-    return loaded
+    return fit_mapper(kind or cfg.calibration.model, px, spec.corners_cm(),
+                      image_size=(cam.width_px, cam.height_px), camera_height_cm=height,
+                      ring=ring, board=f"{spec.size_text} @ {spec.square_cm:g} cm (simulated)",
+                      seed=cfg.calibration.seed)
+
+
+def sim_model(cfg: Config, source, store: ModelStore):
+    """The simulated source's own model (`fit_sim_mapper`), stored as a new version."""
+    return store.put(to_onnx(fit_sim_mapper(cfg, source.world)).SerializeToString())
 
 
 def _image_angle_of_x(cam) -> float:

@@ -7,24 +7,17 @@ import numpy as np
 import pytest
 
 from calib import setups
-from calib.board import BoardSpec, Correspondences, detect_corners
-from calib.mappers import fit_mapper
 from calib.onnx_io import OnnxMapper, to_onnx
 from vision_server.config import Config, with_overrides
 from vision_server.pipeline import Pipeline
 from vision_server.sim import SimWorld
-from vision_server.startup import _image_angle_of_x
+from vision_server.startup import fit_sim_mapper
 
 
 @functools.lru_cache(maxsize=8)
 def fitted_model(camera: str, kind: str = "hybrid") -> bytes:
-    cam = setups.preset(camera)
-    world = SimWorld(Config(), cam)
-    spec = BoardSpec()
-    px = detect_corners(world.board_image(spec), spec, x_direction_deg=_image_angle_of_x(cam))
-    ring = Correspondences(spec, px, (cam.width_px, cam.height_px), 1, 0.0).ring
-    m = fit_mapper(kind, px, spec.corners_cm(), image_size=(cam.width_px, cam.height_px),
-                   camera_height_cm=cam.center_cm[2], ring=ring)
+    cfg = Config()
+    m = fit_sim_mapper(cfg, SimWorld(cfg, setups.preset(camera)), kind)
     return to_onnx(m, version="test").SerializeToString()
 
 
