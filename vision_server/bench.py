@@ -114,20 +114,12 @@ ACCURACY_SCENES = (
 )
 
 
-def _mjpg(img: np.ndarray, quality: int = 80) -> np.ndarray:
-    """What a USB webcam's MJPG stream does to a frame: JPEG with 4:2:0 chroma."""
-    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality,
-                                         cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
-                                         cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420])
-    return cv2.imdecode(buf, cv2.IMREAD_COLOR)
-
-
 def run_accuracy_bench(frames: int = 15, seed: int = 0, progress=None) -> dict:
     """The pipeline against the simulator's ground truth, per scene, with the model fitted
     from the simulated chessboard of the same camera (its height given)."""
     from calib.onnx_io import OnnxMapper
     from vision_server.config import with_overrides
-    from vision_server.evaluate import Accuracy
+    from vision_server.evaluate import mjpg, replay_accuracy
     from vision_server.pipeline import Pipeline
     from vision_server.sim import SimWorld
     from vision_server.sim.render import Effects
@@ -141,13 +133,8 @@ def run_accuracy_bench(frames: int = 15, seed: int = 0, progress=None) -> dict:
         world = SimWorld(cfg, setups.preset(camera))
         pipe = Pipeline(cfg, OnnxMapper(models[camera]), "bench")
         effects = Effects(noise_sigma=6.0, blur_px=0.7, exposure_s=0.008) if fx else None
-        acc = Accuracy()
-        for i in range(0, 8 * frames, 8):
-            img = world.frame(i, effects)
-            if enc:
-                img = _mjpg(img)
-            acc.add(pipe.process(Frame(i, float(i), img)), world.truth(i))
-        row = {"scene": label, **acc.summary()}
+        row = {"scene": label, **replay_accuracy(world, pipe, range(0, 8 * frames, 8), effects,
+                                                 mjpg if enc else None)}
         rows.append(row)
         if progress:
             progress(f"{label}: heading mean {row['heading_deg']['mean']:.2f} deg")

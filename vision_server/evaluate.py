@@ -75,3 +75,28 @@ class Accuracy:
                 "ball_phantom": self.ball_phantom,
                 "position_cm": st(self.pos_err_cm), "heading_deg": st(self.heading_err_deg),
                 "ball_cm": st(self.ball_err_cm)}
+
+
+def mjpg(img: np.ndarray, quality: int = 80) -> np.ndarray:
+    """What a USB webcam's MJPG stream does to a frame: JPEG with 4:2:0 chroma."""
+    import cv2
+
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality,
+                                         cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
+                                         cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420])
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR)
+
+
+def replay_accuracy(world, pipeline, indices, effects=None, encode=None) -> dict:
+    """The pipeline on frames `indices` of a simulated world (rendered with `effects`, then
+    passed through `encode`, e.g. `mjpg`), against their ground truth: `Accuracy.summary()`."""
+    from vision_server.frame import Frame
+
+    acc = Accuracy()
+    for i in indices:
+        img = world.frame(i, effects)
+        if encode is not None:
+            img = encode(img)
+        acc.add(pipeline.process(Frame(i, float(i), img)), world.truth(i))
+    return acc.summary()
+

@@ -32,30 +32,4 @@ def bench():
     return make
 
 
-def run_frames(world, pipeline, indices, effects=None, encode=None):
-    """Results and truths for frames `indices` (optionally re-encoded, e.g. as JPEG)."""
-    from vision_server.frame import Frame
-
-    out = []
-    for i in indices:
-        img = world.frame(i, effects)
-        if encode is not None:
-            img = encode(img)
-        res = pipeline.process(Frame(i, float(i), img))
-        out.append((res, world.truth(i)))
-    return out
-
-
-def jpeg(quality=80, chroma_half=True):
-    import cv2
-
-    def enc(img):
-        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality,
-                                             cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
-                                             cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420 if chroma_half
-                                             else cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444])
-        return cv2.imdecode(buf, cv2.IMREAD_COLOR)
-    return enc
-
-
-__all__ = ["fitted_model", "run_frames", "jpeg", "np"]
+__all__ = ["fitted_model", "np"]
