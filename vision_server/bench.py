@@ -208,6 +208,7 @@ def run_latency_bench(frames: int = 1200, fps: float = 120.0, progress=None) -> 
     from vision_server.pipeline import Pipeline
     from vision_server.sim import SimWorld
     from vision_server.sinks.zenoh import ZenohSink
+    from vision_server.sources import monotonic_pacer
 
     cfg = Config()
     world = SimWorld(cfg, setups.preset("default"))
@@ -229,8 +230,8 @@ def run_latency_bench(frames: int = 1200, fps: float = 120.0, progress=None) -> 
         name, state = "bench", "open"
 
         def __init__(self):
-            self.i, self.fps = 0, fps
-            self.t_next = time.monotonic()
+            self.i = 0
+            self.pacer = monotonic_pacer(fps)  # as a camera or a paced replay delivers
 
         def open(self):
             pass
@@ -239,10 +240,7 @@ def run_latency_bench(frames: int = 1200, fps: float = 120.0, progress=None) -> 
             if self.i >= frames + 20:
                 self.state = "ended"
                 return None
-            now = time.monotonic()
-            if self.t_next > now:
-                time.sleep(self.t_next - now)
-            self.t_next += 1.0 / fps
+            next(self.pacer)
             f = Frame(self.i, time.time(), imgs[self.i % len(imgs)])
             self.i += 1
             return f
