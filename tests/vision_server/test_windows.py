@@ -66,3 +66,25 @@ def test_a_blend_of_two_colours_is_unmixed_in_proportion():
         # the blended column (offset 0) carries the team's share, its neighbours 1 and 0
         assert abs(w[8, 8] - share) < 0.05, (share, w[8, 7:10])
         assert w[8, 7] > 0.97 and w[8, 9] < 0.03
+
+
+def test_reduced_windows_are_windows_of_the_reduced_image():
+    # Windows reduced k times equal windows of the image area-averaged k times, with the
+    # centres in reduced pixels, also where a window leaves the image.
+    import cv2
+
+    rng = np.random.default_rng(2)
+    for k in (2, 3):
+        h, w = 30 * k, 40 * k
+        img = _frame(3, h, w)
+        img[10 * k:16 * k + 1, 12 * k:20 * k] = COLORS.nominal_bgr[1]  # a patch, off the grid
+        img[13 * k:15 * k, 14 * k - 1:17 * k] = COLORS.nominal_bgr[3]
+        small = cv2.resize(img, (w // k, h // k), interpolation=cv2.INTER_AREA)
+        centres = np.array([[15.0, 13.0], [1.0, 28.0], [20.4, 12.6]]) + rng.random((3, 2))
+        full = Windows(img, centres, 6, COLORS, k)
+        ref = Windows(small, centres, 6, COLORS)
+        assert np.array_equal(full.centre, ref.centre)
+        for name in ("c1", "c2", "alpha"):
+            assert np.array_equal(getattr(full, name)[:2], getattr(ref, name)[:2]), (k, name)
+        # the second window leaves the image: beyond it, carpet in both
+        assert np.allclose(full.weight(np.uint8(1)), ref.weight(np.uint8(1)), atol=1e-6)

@@ -30,6 +30,12 @@ from vision_server.markers import MarkerLayout
 GROW_ACROSS_PX = 0.8
 
 
+def _full(p: tuple[float, float], k: int) -> tuple[float, float]:
+    """A point in pixels reduced k times, in full pixels (reduced pixel i covers k i .. k i +
+    k - 1, so its centre is at k i + (k - 1) / 2)."""
+    return (p[0] * k + (k - 1) / 2, p[1] * k + (k - 1) / 2)
+
+
 @dataclass(frozen=True)
 class RobotObs:
     team: str
@@ -138,10 +144,11 @@ class Detector:
         probe = self._probe
         top_px = self.layout.size_cm * probe if probe > 0 else 12.0
         step = int(max(1, min(8, top_px // 5)))
-        # The coarse class map: BGR565 of the whole frame (cheap), looked up at every step-th
-        # pixel through a strided view (copying a strided colour image costs ten times more).
-        code = cv2.cvtColor(bgr, cv2.COLOR_BGR2BGR565).view(np.uint16)[::step, ::step, 0]
-        cls = np.take(self.colors.lut, code)
+        # The fine stage works on windows reduced `red` times where the marker's top is large
+        # (more pixels than it needs): heading and position hardly change, the cost does.
+        fine = self.cfg.fine_top_px
+        red = int(max(1, top_px // fine)) if fine > 0 else 1
+        cls = self._class_map(bgr, step)
         seeds: list[tuple[float, float, float, int]] = []  # u, v, area px, team class
         ball_cands: list[tuple[float, float, float]] = []
         ball_code = self.colors.ball_id | SEED_BIT
@@ -185,9 +192,10 @@ class Detector:
                 seeds_cls.append(k)
                 seeds_s.append(sc[i])
                 seeds_alt.append(None)
-        seeds_px = np.array(seeds_px, float).reshape(-1, 2)
-        seeds_s = np.array(seeds_s, float)
-        balls = self._ball_candidates(ball_cands)
+        # From here on in the fine stage's pixels (reduced `red` times; see `Windows`).
+        seeds_px = (np.array(seeds_px, float).reshape(-1, 2) - (red - 1) / 2) / red
+        seeds_s = np.array(seeds_s, float) / red
+        balls = self._ball_candidates(ball_cands, red)
         if not len(seeds_px) and balls is None:
             return Detections([], None, 0, 0)
         # One batch of full-resolution windows for the robots and the ball candidates.
@@ -203,20 +211,42 @@ class Detector:
         if balls is not None:
             half = max(half, int(math.ceil(float(balls[2].max()) * 1.6 + 2)))
             centres = np.concatenate([seeds_px, balls[0]])
-        win = Windows(bgr, centres, half, self.colors)
+        win = Windows(bgr, centres, half, self.colors, red)
         robots, dropped = self._robots(seeds_px, np.array(seeds_cls, int), seeds_s,
                                        win.rows(slice(0, r)), seeds_alt)
         ball = None
         if balls is not None:
-            ball = self._ball(balls, win.rows(slice(r, None)), robots)
+            ball = self._ball(balls, win.rows(slice(r, None)), robots, red)
+        if red > 1:
+            robots = [RobotObs(o.team, o.id, _full(o.rear_px, red), _full(o.front_px, red),
+                               _full(o.centre_px, red), o.confidence) for o in robots]
+            if ball is not None:
+                ball = BallObs(_full(ball.px, red), ball.confidence)
         return Detections(robots, ball, r + len(ball_cands), dropped)
 
-    def _ball_candidates(self, cands: list):
-        """(centres, px/cm, radius px) of the coarse orange blobs near the ball's size."""
+    def _class_map(self, bgr: np.ndarray, step: int) -> np.ndarray:
+        """The class of every step-th pixel (rows and columns)."""
+        if step <= 2:
+            # BGR565 of the whole frame (cheap), looked up through a strided view (copying a
+            # strided colour image costs ten times more).
+            code = cv2.cvtColor(bgr, cv2.COLOR_BGR2BGR565).view(np.uint16)[::step, ::step, 0]
+        else:
+            # Sparser: the pixels picked first (a nearest-neighbour resize reads only the rows
+            # it keeps), then converted. The crop to whole steps makes the scale exact.
+            h, w = bgr.shape[:2]
+            small = cv2.resize(bgr[:h - h % step, :w - w % step], (w // step, h // step),
+                               interpolation=cv2.INTER_NEAREST)
+            code = cv2.cvtColor(small, cv2.COLOR_BGR2BGR565).view(np.uint16)[..., 0]
+        return np.take(self.colors.lut, code)
+
+    def _ball_candidates(self, cands: list, k: int = 1):
+        """(centres, px/cm, radius px) of the coarse orange blobs near the ball's size, in the
+        fine stage's pixels (reduced k times)."""
         if not cands:
             return None
         pts = np.array([[c[0], c[1]] for c in cands])
         s = self._px_per_cm(pts, np.zeros(0))
+        pts, s = (pts - (k - 1) / 2) / k, s / k
         r_px = self.ball_r_cm * s
         area0 = np.array([c[2] for c in cands]) / (math.pi * r_px ** 2)
         keep = (area0 > 0.3 * self.cfg.ball_min_fraction) & (area0 < 2 * self.cfg.ball_max_fraction)
@@ -373,7 +403,7 @@ class Detector:
 
     # --- ball ----------------------------------------------------------------------------
 
-    def _ball(self, balls, win: Windows, robots: list[RobotObs]) -> BallObs | None:
+    def _ball(self, balls, win: Windows, robots: list[RobotObs], k: int = 1) -> BallObs | None:
         pts, s, r_px = balls
         w = win.weight(np.uint8(self.colors.ball_id)) * win.disk(pts, 1.5 * r_px)
         mo = win.moments2(w).astype(np.float64)
@@ -399,13 +429,14 @@ class Detector:
             robot_c = np.array([o.centre_px for o in robots])
             d_px = np.linalg.norm(c[:, None] - robot_c[None], axis=2)
             ok &= ~(d_px < self.layout.half * s[:, None]).any(axis=1)
-        if self._last_ball is not None:
-            jump_cm = np.linalg.norm(c - self._last_ball, axis=1) / np.maximum(s, 1e-9)
+        if self._last_ball is not None:  # (kept in full pixels: k may change)
+            jump_cm = np.linalg.norm(c * k + (k - 1) / 2 - self._last_ball, axis=1) / (
+                np.maximum(s * k, 1e-9))
             score = score / (1.0 + jump_cm / 50.0)
         score = np.where(ok, score, 0.0)
         best = int(np.argmax(score))
         best_score = float(score[best])
         if not best_score > 0:
             return None
-        self._last_ball = np.array([cu[best], cv_[best]])
+        self._last_ball = np.array([cu[best], cv_[best]]) * k + (k - 1) / 2
         return BallObs((float(cu[best]), float(cv_[best])), float(min(1.0, best_score)))

@@ -50,27 +50,32 @@ def _offsets(half: int) -> tuple[np.ndarray, ...]:
 
 class Windows:
     """(2 half + 1)^2 pixels around each centre, as colour fractions: each pixel is a blend of
-    class `c1` (share `alpha`) and class `c2` (share `beta` = 1 - alpha); c1 == c2 off edges."""
+    class `c1` (share `alpha`) and class `c2` (share `beta` = 1 - alpha); c1 == c2 off edges.
 
-    def __init__(self, bgr: np.ndarray, centres: np.ndarray, half: int, colors: ColorTable):
+    With `k` > 1 the windows are of the image reduced k times (each pixel the mean of a k x k
+    block, pixel (i, j) covering full pixels k i .. k i + k - 1), and centres are in reduced
+    pixels: only the windows are reduced, never the whole frame."""
+
+    def __init__(self, bgr: np.ndarray, centres: np.ndarray, half: int, colors: ColorTable,
+                 k: int = 1):
         h, w = bgr.shape[:2]
         n = 2 * half + 1
+        nk = n * k
         self.n, self.half = n, half
-        self.centre = np.rint(centres).astype(np.float32)  # (W, 2) pixels
-        cu, cv = self.centre.T.astype(int)
+        self.centre = np.rint(centres).astype(np.float32)  # (W, 2) pixels (reduced)
+        cu, cv = (self.centre.T.astype(int) - half) * k  # full-resolution top-left corners
         nw = len(cu)
-        col = np.empty((nw, n, n, 3), np.uint8)
+        col = np.empty((nw, nk, nk, 3), np.uint8)
         border = []
-        for i, (u, v) in enumerate(zip((cu - half).tolist(), (cv - half).tolist(),
-                                       strict=True)):
-            if u >= 0 and v >= 0 and u + n <= w and v + n <= h:
-                col[i] = bgr[v:v + n, u:u + n]  # slicing: far cheaper than fancy indexing
+        for i, (u, v) in enumerate(zip(cu.tolist(), cv.tolist(), strict=True)):
+            if u >= 0 and v >= 0 and u + nk <= w and v + nk <= h:
+                col[i] = bgr[v:v + nk, u:u + nk]  # slicing: far cheaper than fancy indexing
             else:
                 border.append(i)
-        off = np.arange(-half, half + 1)
         self.duv, self.r2, self.m1, self._m2 = _offsets(half)
         if border:
             b = np.array(border)
+            off = np.arange(nk)
             vv = cv[b, None, None] + off[None, :, None]
             uu = cu[b, None, None] + off[None, None, :]
             part = bgr[np.clip(vv, 0, h - 1), np.clip(uu, 0, w - 1)]
@@ -79,6 +84,10 @@ class Windows:
             part[(vv < 0) | (vv >= h) | (uu < 0) | (uu >= w)] = colors.nominal_bgr[
                 colors.background_id]
             col[b] = part
+        if k > 1:
+            # The windows are stacked in rows of nk, a multiple of k: no block spans two.
+            col = cv2.resize(col.reshape(nw * nk, nk, 3), (n, nw * n),
+                             interpolation=cv2.INTER_AREA).reshape(nw, n, n, 3)
         cls = (colors.classify(col.reshape(nw * n, n, 3)) & ~np.uint8(SEED_BIT)).reshape(
             nw, n, n)
         self.c1, self.c2, self.alpha = _unmix(col, cls, colors)
