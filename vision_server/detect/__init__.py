@@ -406,37 +406,39 @@ class Detector:
     def _ball(self, balls, win: Windows, robots: list[RobotObs], k: int = 1) -> BallObs | None:
         pts, s, r_px = balls
         w = win.weight(np.uint8(self.colors.ball_id)) * win.disk(pts, 1.5 * r_px)
-        mo = win.moments2(w).astype(np.float64)
-        area = mo[:, 0]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            mu_ = mo[:, 1:3] / area[:, None]
-            suu = mo[:, 3] / area - mu_[:, 0] ** 2
-            svv = mo[:, 4] / area - mu_[:, 1] ** 2
-            suv = mo[:, 5] / area - mu_[:, 0] * mu_[:, 1]
-        cu, cv_ = win.centre[:, 0] + mu_[:, 0], win.centre[:, 1] + mu_[:, 1]
-        # Roundness: the ratio of the second moments' eigenvalues (a seam is long and thin).
-        tr, det = suu + svv, suu * svv - suv * suv
-        disc = np.sqrt(np.maximum(tr * tr / 4 - det, 0))
-        with np.errstate(invalid="ignore", divide="ignore"):
-            roundness = (tr / 2 - disc) / (tr / 2 + disc)
-            ratio = area / (math.pi * r_px ** 2)
-            score = np.minimum(ratio, 1 / ratio) * np.minimum(1.0, roundness / 0.7)
-        ok = (np.isfinite(cu) & (ratio >= self.cfg.ball_min_fraction)
-              & (ratio <= self.cfg.ball_max_fraction) & (roundness >= 0.35))
-        c = np.stack([cu, cv_], 1)
-        if robots:
-            # Orange on a robot's top is a misread marker, not the ball.
-            robot_c = np.array([o.centre_px for o in robots])
-            d_px = np.linalg.norm(c[:, None] - robot_c[None], axis=2)
-            ok &= ~(d_px < self.layout.half * s[:, None]).any(axis=1)
-        if self._last_ball is not None:  # (kept in full pixels: k may change)
-            jump_cm = np.linalg.norm(c * k + (k - 1) / 2 - self._last_ball, axis=1) / (
-                np.maximum(s * k, 1e-9))
-            score = score / (1.0 + jump_cm / 50.0)
-        score = np.where(ok, score, 0.0)
-        best = int(np.argmax(score))
-        best_score = float(score[best])
-        if not best_score > 0:
+        # The per-pixel work in one product; the few candidates' scores in plain floats
+        # (numpy's per-call cost is most of the time on arrays of one or two).
+        mo = win.moments2(w).tolist()
+        centre, s_l, r_l = win.centre.tolist(), s.tolist(), r_px.tolist()
+        robot_c = [o.centre_px for o in robots]
+        near_px = self.layout.half  # orange on a robot's top is a misread marker, not the ball
+        cfg = self.cfg
+        best, best_score = None, 0.0
+        for i, (m0, m1u, m1v, m2u, m2v, m2uv) in enumerate(mo):
+            if not m0 > 0:
+                continue
+            mu, mv = m1u / m0, m1v / m0
+            suu, svv, suv = m2u / m0 - mu * mu, m2v / m0 - mv * mv, m2uv / m0 - mu * mv
+            # Roundness: the ratio of the second moments' eigenvalues (a seam is long and thin).
+            tr, det = suu + svv, suu * svv - suv * suv
+            disc = math.sqrt(max(tr * tr / 4 - det, 0.0))
+            roundness = (tr / 2 - disc) / (tr / 2 + disc) if tr > 0 else 0.0
+            ratio = m0 / (math.pi * r_l[i] ** 2)
+            if not (cfg.ball_min_fraction <= ratio <= cfg.ball_max_fraction
+                    and roundness >= 0.35):
+                continue
+            cu, cv_ = centre[i][0] + mu, centre[i][1] + mv
+            if any(math.hypot(cu - rc[0], cv_ - rc[1]) < near_px * s_l[i] for rc in robot_c):
+                continue
+            score = min(ratio, 1 / ratio) * min(1.0, roundness / 0.7)
+            if self._last_ball is not None:  # (kept in full pixels: k may change)
+                jump_cm = math.hypot(cu * k + (k - 1) / 2 - self._last_ball[0],
+                                     cv_ * k + (k - 1) / 2 - self._last_ball[1]) / max(
+                                         s_l[i] * k, 1e-9)
+                score = score / (1.0 + jump_cm / 50.0)
+            if score > best_score:
+                best, best_score = (cu, cv_), score
+        if best is None:
             return None
-        self._last_ball = np.array([cu[best], cv_[best]]) * k + (k - 1) / 2
-        return BallObs((float(cu[best]), float(cv_[best])), float(min(1.0, best_score)))
+        self._last_ball = (best[0] * k + (k - 1) / 2, best[1] * k + (k - 1) / 2)
+        return BallObs(best, min(1.0, best_score))
