@@ -17,12 +17,14 @@ from vision_server.sim import BallState, RobotState, Scene, SimWorld
 LAYOUT = MarkerLayout.from_config(Config().markers)
 
 
-def _run(robots, ball=None, camera=None, cfg=None):
+def _run(robots, ball=None, camera=None, cfg=None, preset="default"):
+    from calib import setups
+
     cfg = cfg or Config()
     scene = Scene.fixed(LAYOUT, robots, ball)
-    world = SimWorld(cfg, camera, scene)
+    world = SimWorld(cfg, camera or setups.preset(preset), scene)
     img = world.frame(0)
-    pipe = Pipeline(cfg, OnnxMapper(fitted_model("default")), "t")
+    pipe = Pipeline(cfg, OnnxMapper(fitted_model(preset)), "t")
     return pipe.process(Frame(0, 0.0, img)), world
 
 
@@ -56,10 +58,12 @@ TOUCHING = {
 }
 
 
+# 1280 x 1024 runs the fine stage on windows reduced twice
+@pytest.mark.parametrize("preset", ["default", "1280x1024"])
 @pytest.mark.parametrize("name", list(TOUCHING))
-def test_robots_touching_each_other(name):
+def test_robots_touching_each_other(name, preset):
     robots = TOUCHING[name]
-    res, _ = _run(robots)
+    res, _ = _run(robots, preset=preset)
     got = _by_key(res)
     assert set(got) == {(r.team, r.id) for r in robots}, name
     for r in robots:

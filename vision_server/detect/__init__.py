@@ -113,6 +113,7 @@ class Detector:
         self._last_ball: np.ndarray | None = None
         self._auto_scale = 0.0  # running px/cm estimate when there is no model
         self._probe: float | None = None  # px/cm at the image's centre
+        self.reduction = 1  # the fine stage's, on the last frame (see `detect`)
         lay = layout
         tp, lp = lay.team_patch, lay.left_patch
         self._team_area_cm2 = tp.area_cm2
@@ -147,7 +148,7 @@ class Detector:
         # The fine stage works on windows reduced `red` times where the marker's top is large
         # (more pixels than it needs): heading and position hardly change, the cost does.
         fine = self.cfg.fine_top_px
-        red = int(max(1, top_px // fine)) if fine > 0 else 1
+        red = self.reduction = int(max(1, top_px // fine)) if fine > 0 else 1
         cls = self._class_map(bgr, step)
         seeds: list[tuple[float, float, float, int]] = []  # u, v, area px, team class
         ball_cands: list[tuple[float, float, float]] = []
@@ -225,18 +226,11 @@ class Detector:
         return Detections(robots, ball, r + len(ball_cands), dropped)
 
     def _class_map(self, bgr: np.ndarray, step: int) -> np.ndarray:
-        """The class of every step-th pixel (rows and columns)."""
-        if step <= 2:
-            # BGR565 of the whole frame (cheap), looked up through a strided view (copying a
-            # strided colour image costs ten times more).
-            code = cv2.cvtColor(bgr, cv2.COLOR_BGR2BGR565).view(np.uint16)[::step, ::step, 0]
-        else:
-            # Sparser: the pixels picked first (a nearest-neighbour resize reads only the rows
-            # it keeps), then converted. The crop to whole steps makes the scale exact.
-            h, w = bgr.shape[:2]
-            small = cv2.resize(bgr[:h - h % step, :w - w % step], (w // step, h // step),
-                               interpolation=cv2.INTER_NEAREST)
-            code = cv2.cvtColor(small, cv2.COLOR_BGR2BGR565).view(np.uint16)[..., 0]
+        """The class of every step-th pixel (rows and columns): BGR565 of every step-th row
+        (a view; each row is contiguous, so OpenCV reads it in place), looked up at every
+        step-th column through a strided view (copying a strided colour image costs ten
+        times more)."""
+        code = cv2.cvtColor(bgr[::step], cv2.COLOR_BGR2BGR565).view(np.uint16)[:, ::step, 0]
         return np.take(self.colors.lut, code)
 
     def _ball_candidates(self, cands: list, k: int = 1):
@@ -246,13 +240,12 @@ class Detector:
             return None
         pts = np.array([[c[0], c[1]] for c in cands])
         s = self._px_per_cm(pts, np.zeros(0))
-        pts, s = (pts - (k - 1) / 2) / k, s / k
-        r_px = self.ball_r_cm * s
-        area0 = np.array([c[2] for c in cands]) / (math.pi * r_px ** 2)
+        area0 = np.array([c[2] for c in cands]) / (math.pi * (self.ball_r_cm * s) ** 2)
         keep = (area0 > 0.3 * self.cfg.ball_min_fraction) & (area0 < 2 * self.cfg.ball_max_fraction)
         if not keep.any():
             return None
-        return pts[keep], s[keep], r_px[keep]
+        s = s[keep] / k
+        return (pts[keep] - (k - 1) / 2) / k, s, self.ball_r_cm * s
 
     def _split(self, cls, u, v, area, step, k, n) -> list[list[tuple[float, float]]]:
         """Ways to split a blob that holds n team patches: lists of n centres each."""
