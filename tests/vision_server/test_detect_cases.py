@@ -136,3 +136,20 @@ def test_ball_next_to_a_robot_and_no_false_ball_from_seams():
     assert res.ball is None
     res, _ = _run(robots, BallState(6.5, 0.0, 2.135))
     assert res.ball is not None and math.hypot(res.ball.x_cm - 6.5, res.ball.y_cm) < 0.5
+
+
+def test_scale_map_local_matrix():
+    # A mapper that stretches x twice as much as y and turns y over (as image rows run
+    # against the field's y): the scale map's local matrix is its inverse Jacobian.
+    from vision_server.detect import ScaleMap
+
+    def mapper(px, z_cm=0.0):
+        px = np.asarray(px, float)
+        return np.stack([px[:, 0] / 2.0 + 0.001 * px[:, 1], -px[:, 1] / 1.0], -1)
+
+    sm = ScaleMap((320, 240), mapper)
+    m = sm.jac(np.array([[10.0, 10.0], [300.0, 200.0]]))
+    assert m.shape == (2, 2, 2)
+    assert np.allclose(m[0], [[0.5, 0.001], [0.0, -1.0]], atol=1e-5)
+    assert np.allclose(sm.at(np.array([[50.0, 50.0]])), 1 / np.sqrt(0.5), rtol=1e-4)
+    assert ScaleMap((320, 240)).jac(np.zeros((1, 2))) is None

@@ -23,6 +23,17 @@ def test_lossless_replay_accuracy(bench, camera, heading_limit_deg):
     assert s["balls_found"] == s["balls_true"] and s["ball_cm"]["mean"] <= 0.25, s
 
 
+@pytest.mark.parametrize("camera", ["fisheye", "moustache"])
+def test_strong_lens_distortion(bench, camera):
+    # Near the edge of a fisheye a marker is imaged squeezed along the radius: the pose
+    # passes measure it through the model's local 2 x 2 map, not one scale (with one scale
+    # the fisheye lost 2 of 165 robots and read headings 3.3 degrees off on average).
+    world, pipe = bench(camera)
+    s = replay_accuracy(world, pipe, range(0, 120, 8))
+    assert s["robots_found"] == s["robots_true"] and s["wrong_id"] == 0, s
+    assert s["phantom"] == 0 and s["heading_deg"]["mean"] <= 1.0, s
+
+
 @pytest.mark.parametrize("camera, seed", [("default", 0), ("h240-rot30", 3), ("1280x1024", 1)])
 def test_mjpg_replay_keeps_every_id(bench, camera, seed):
     world, pipe = bench(camera, {"sim.seed": seed})

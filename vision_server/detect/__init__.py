@@ -7,8 +7,11 @@
    per pixel (each pixel unmixed between its class and its neighbour's, with colours measured
    in the same window), so centroids are sub-pixel and blended seams do not read as a third
    colour (`windows`). The marker's pose is refined inside oriented masks of its own patches,
-   which keeps touching robots apart; each ID colour is voted inside its own front square, and
-   the front point is the midpoint of the two squares' own centroids.
+   which keeps touching robots apart; the masks are laid out in field centimetres through the
+   model's local 2 x 2 map at the robot (a wide lens squeezes a marker along the radius). Each
+   ID colour is voted inside its own front square, and the front point is the midpoint of the
+   two squares' own centroids. Where the marker's top spans several times the pixels this
+   needs, the windows are area-reduced first (`detect.fine_top_px`).
 3. The ball: the best orange candidate by size, roundness and continuity with the last frame.
 
 Everything here is in pixels; `pipeline` maps the results to the field.
@@ -61,8 +64,12 @@ class Detections:
 
 
 class ScaleMap:
-    """Pixels per centimetre at the robots' top height across the image, from the model (a
-    coarse grid, looked up nearest), or one value when there is no model."""
+    """The model's local scale at the robots' top height across the image, on a grid of
+    about 16 px cells (looked up nearest): pixels per centimetre, and the 2 x 2 matrix of
+    centimetres per pixel (a wide lens images a marker stretched more along one direction
+    than the other); one value when there is no model."""
+
+    CELL_PX = 16
 
     def __init__(self, image_size: tuple[int, int], mapper=None, z_cm: float = 7.5,
                  default_px_per_cm: float = 0.0) -> None:
@@ -70,7 +77,9 @@ class ScaleMap:
         self.default = default_px_per_cm
         self.grid = None
         if mapper is not None:
-            gu, gv = np.linspace(0, w - 1, 17), np.linspace(0, h - 1, 13)
+            nu = int(math.ceil((w - 1) / self.CELL_PX)) + 1
+            nv = int(math.ceil((h - 1) / self.CELL_PX)) + 1
+            gu, gv = np.linspace(0, w - 1, nu), np.linspace(0, h - 1, nv)
             u, v = np.meshgrid(gu, gv)
             px = np.stack([u.ravel(), v.ravel()], -1)
             d = 1.0
@@ -79,20 +88,33 @@ class ScaleMap:
             det = np.abs(fx[:, 0] * fy[:, 1] - fx[:, 1] * fy[:, 0])
             with np.errstate(divide="ignore", invalid="ignore"):
                 s = 1.0 / np.sqrt(det)
-            s = np.where(np.isfinite(s) & (s > 0), s, np.nan)
-            if np.isfinite(s).any():
-                s = np.where(np.isfinite(s), s, np.nanmedian(s))
-                self.grid = s.reshape(len(gv), len(gu))
-                self._sx, self._sy = (len(gu) - 1) / max(w - 1, 1), (len(gv) - 1) / max(h - 1, 1)
+            jac = np.stack([fx, fy], -1)  # (N, 2, 2): field cm per pixel, columns u and v
+            good = np.isfinite(s) & (s > 0) & np.isfinite(jac).all(axis=(1, 2))
+            if good.any():
+                # Where the model gives nothing usable, the median scale, isotropic.
+                s = np.where(good, s, np.nanmedian(s[good]))
+                jac[~good] = np.median(jac[good], axis=0)
+                self.grid = s.reshape(nv, nu)
+                self.jac_grid = jac.reshape(nv, nu, 2, 2).astype(np.float32)
+                self._sx, self._sy = (nu - 1) / max(w - 1, 1), (nv - 1) / max(h - 1, 1)
+
+    def _cells(self, px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # (np.clip costs ten times minimum and maximum on a few points)
+        i = np.minimum(np.maximum(np.rint(px[:, 1] * self._sy), 0), self.grid.shape[0] - 1)
+        j = np.minimum(np.maximum(np.rint(px[:, 0] * self._sx), 0), self.grid.shape[1] - 1)
+        return i.astype(int), j.astype(int)
 
     def at(self, px: np.ndarray) -> np.ndarray:
         px = np.asarray(px, float).reshape(-1, 2)
         if self.grid is None:
             return np.full(len(px), self.default)
-        # (np.clip costs ten times minimum and maximum on a few points)
-        i = np.minimum(np.maximum(np.rint(px[:, 1] * self._sy), 0), self.grid.shape[0] - 1)
-        j = np.minimum(np.maximum(np.rint(px[:, 0] * self._sx), 0), self.grid.shape[1] - 1)
-        return self.grid[i.astype(int), j.astype(int)]
+        return self.grid[self._cells(px)]
+
+    def jac(self, px: np.ndarray) -> np.ndarray | None:
+        """(N, 2, 2) field centimetres per pixel at each point; None without a model."""
+        if self.grid is None:
+            return None
+        return self.jac_grid[self._cells(np.asarray(px, float).reshape(-1, 2))]
 
     @property
     def known(self) -> bool:
@@ -134,6 +156,15 @@ class Detector:
             est = math.sqrt(float(np.median(coarse_areas_px)) / self._team_area_cm2)
             self._auto_scale = est if not self._auto_scale else 0.9 * self._auto_scale + 0.1 * est
         return np.full(len(px), self._auto_scale or 1.0)
+
+    def _cm_per_px(self, px: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """(N, 2, 2) field cm per pixel at px: the model's, else 1 / s (pixels per cm) in
+        every direction."""
+        m = self.scale.jac(px)
+        if m is None:
+            m = np.eye(2, dtype=np.float32)[None] / np.maximum(s, 1e-9).astype(
+                np.float32)[:, None, None]
+        return m
 
     # --- the frame -----------------------------------------------------------------------
 
@@ -194,8 +225,10 @@ class Detector:
                 seeds_s.append(sc[i])
                 seeds_alt.append(None)
         # From here on in the fine stage's pixels (reduced `red` times; see `Windows`).
-        seeds_px = (np.array(seeds_px, float).reshape(-1, 2) - (red - 1) / 2) / red
-        seeds_s = np.array(seeds_s, float) / red
+        seeds_px = np.array(seeds_px, float).reshape(-1, 2)
+        seeds_s = np.array(seeds_s, float)
+        seeds_m = self._cm_per_px(seeds_px, seeds_s) * np.float32(red)
+        seeds_px, seeds_s = (seeds_px - (red - 1) / 2) / red, seeds_s / red
         balls = self._ball_candidates(ball_cands, red)
         if not len(seeds_px) and balls is None:
             return Detections([], None, 0, 0)
@@ -213,7 +246,7 @@ class Detector:
             half = max(half, int(math.ceil(float(balls[2].max()) * 1.6 + 2)))
             centres = np.concatenate([seeds_px, balls[0]])
         win = Windows(bgr, centres, half, self.colors, red)
-        robots, dropped = self._robots(seeds_px, np.array(seeds_cls, int), seeds_s,
+        robots, dropped = self._robots(seeds_px, np.array(seeds_cls, int), seeds_s, seeds_m,
                                        win.rows(slice(0, r)), seeds_alt)
         ball = None
         if balls is not None:
@@ -276,7 +309,10 @@ class Detector:
         return [[tuple(c) for c in cen]]
 
     def _robots(self, seeds: np.ndarray, seed_cls: np.ndarray, s: np.ndarray,
-                win: Windows, alts: list | None = None) -> tuple[list[RobotObs], int]:
+                cm_per_px: np.ndarray, win: Windows, alts: list | None = None
+                ) -> tuple[list[RobotObs], int]:
+        """Robots from team seeds; s is pixels per cm and cm_per_px the (R, 2, 2) local
+        map from pixel offsets to field cm at each seed (both in the windows' pixels)."""
         if len(seeds) == 0:
             return [], 0
         lay = self.layout
@@ -309,15 +345,23 @@ class Detector:
         a_mid = np.array([a0 + a1, fa0 + fa1], np.float32)[:, None, None] / 2
         a_half = np.array([a1 - a0, fa1 - fa0], np.float32)[:, None, None] / 2 + grow
         b_mid, b_half = (b0 + b1) / 2, (b1 - b0) / 2 + grow_b
+        # a along the robot and b across it, in field cm from the marker's centre, are dot
+        # products of the pixel offset with M^T A and M^T B, where M is the local cm per
+        # pixel map, A the robot's axis in cm and B = +-A turned a quarter: the sign of
+        # det M keeps b > 0 on the image's left of the axis, where the votes expect it.
+        mj = cm_per_px.astype(np.float32)
+        sign = np.sign(mj[:, 0, 0] * mj[:, 1, 1] - mj[:, 0, 1] * mj[:, 1, 0])
+        turn = np.zeros((r, 2, 2), np.float32)  # A (as a row) @ turn = B
+        turn[:, 1, 0], turn[:, 0, 1] = sign, -sign
         for _ in range(2):
             axis = f - t
-            ax = axis / np.maximum(np.linalg.norm(axis, axis=1, keepdims=True), 1e-9)
             c = t + axis * (-self._a_team / self._lever_cm)
-            # a along the robot, b to its left as seen in the image, in cm from c: both for
-            # every row in one product with the pixel offsets
-            dirs = np.empty((2 * r, 2), np.float32)
-            dirs[:r] = ax / sp[:, None]
-            dirs[r:, 0], dirs[r:, 1] = dirs[:r, 1], -dirs[:r, 0]
+            a_cm = (mj @ axis.astype(np.float32)[:, :, None])[:, :, 0]
+            a_cm /= np.maximum(np.linalg.norm(a_cm, axis=1, keepdims=True), 1e-9)
+            # rows A and B of each robot, times M: both directions for every row in one
+            # product with the pixel offsets
+            ab_cm = np.stack([a_cm, (a_cm[:, None, :] @ turn)[:, 0]], 1) @ mj  # (R, 2, 2)
+            dirs = ab_cm.transpose(1, 0, 2).reshape(2 * r, 2)
             rel = (c - win.centre).astype(np.float32)
             ab = dirs @ win.duv
             a = ab[:r] - (rel * dirs[:r]).sum(1)[:, None]
@@ -342,12 +386,13 @@ class Detector:
             id_ws[kr, rows] * (front_mask & (b < grow_b))]))
         mid = ((kl != kr) & (m_l > 0) & (m_r > 0))[:, None]
         f = np.where(mid, (f_l + f_r) / 2, f)
-        lever_px = np.linalg.norm(f - t, axis=1)
+        lever_cm = np.linalg.norm((mj @ (f - t).astype(np.float32)[:, :, None])[:, :, 0],
+                                  axis=1)
         with np.errstate(invalid="ignore", divide="ignore"):
             purity = np.minimum(votes_l.max(1) / votes_l.sum(1), votes_r.max(1) / votes_r.sum(1))
             team_ratio = team_area / (self._team_area_cm2 * s * s)
             id_ratio = id_area / (self._id_area_cm2 * s * s)
-            lever_ratio = lever_px / (self._lever_cm * s)
+            lever_ratio = lever_cm / self._lever_cm
             conf = np.minimum.reduce([purity, 1 - np.abs(lever_ratio - 1),
                                       np.minimum(team_ratio, 1 / team_ratio),
                                       np.minimum(id_ratio, 1 / id_ratio)])
