@@ -107,6 +107,8 @@ ACCURACY_SCENES = (
     ("640x480 h200", "h200", "", None, {}),
     ("640x480 h240 rot30", "h240-rot30", "", None, {}),
     ("1280x1024", "1280x1024", "", None, {}),
+    ("1920x1080", "1920x1080", "", None, {}),
+    ("strong fisheye 1 m", "fisheye", "", None, {}),
     ("640x480 MJPG q80", "default", "mjpg", None, {}),
     ("640x480 rot30 MJPG q80", "h240-rot30", "mjpg", None, {}),
     ("1280x1024 MJPG q80", "1280x1024", "mjpg", None, {}),
