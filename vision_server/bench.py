@@ -113,6 +113,7 @@ ACCURACY_SCENES = (
     ("640x480 rot30 MJPG q80", "h240-rot30", "mjpg", None, {}),
     ("1280x1024 MJPG q80", "1280x1024", "mjpg", None, {}),
     ("640x480 noise 6 + blur", "default", "", "blur", {"sim.speed_cm_s": 150.0}),
+    ("640x480 40% darker, warm", "default", "dim", None, {}),
 )
 
 
@@ -121,7 +122,7 @@ def run_accuracy_bench(frames: int = 15, seed: int = 0, progress=None) -> dict:
     from the simulated chessboard of the same camera (its height given)."""
     from calib.onnx_io import OnnxMapper
     from vision_server.config import with_overrides
-    from vision_server.evaluate import mjpg, replay_accuracy
+    from vision_server.evaluate import dimmed, mjpg, replay_accuracy, settle
     from vision_server.pipeline import Pipeline
     from vision_server.sim import SimWorld
     from vision_server.sim.render import Effects
@@ -135,8 +136,12 @@ def run_accuracy_bench(frames: int = 15, seed: int = 0, progress=None) -> dict:
         world = SimWorld(cfg, setups.preset(camera))
         pipe = Pipeline(cfg, OnnxMapper(models[camera]), "bench")
         effects = Effects(noise_sigma=6.0, blur_px=0.7, exposure_s=0.008) if fx else None
+        encode = {"": None, "mjpg": mjpg, "dim": dimmed}[enc]
+        # the steady state: the carpet balance has followed the scene's exposure
+        warm = world.frame(10_000, effects)
+        settle(pipe, encode(warm) if encode else warm)
         row = {"scene": label, **replay_accuracy(world, pipe, range(0, 8 * frames, 8), effects,
-                                                 mjpg if enc else None)}
+                                                 encode)}
         rows.append(row)
         if progress:
             progress(f"{label}: heading mean {row['heading_deg']['mean']:.2f} deg")

@@ -164,6 +164,9 @@ class DetectConfig:
     ball_min_fraction: float = _opt(0.3, "ball blob area over its expected area, at least",
                                     lo=0.01, hi=1)
     ball_max_fraction: float = _opt(3.0, "and at most", lo=1, hi=20)
+    carpet_balance: bool = _opt(True, "follow the carpet's measured colour: when exposure, "
+                                "lighting or white balance move it, the colour table is "
+                                "rebuilt for the camera's gains")
     fine_top_px: float = _opt(12.0, "marker top in pixels the fine stage works at: a top k "
                               "times larger is reduced k times (0: never)", lo=0, hi=1000)
 

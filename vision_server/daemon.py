@@ -212,6 +212,9 @@ class Daemon:
             "model": {"version": self.pipeline.version or None,
                       "calibrated": self.pipeline.mapper is not None},
             "errors": self.pipeline.errors,
+            "colors": {"gains_bgr": [round(g, 3) for g in self.pipeline.colors.gains],
+                       "rebuilds": self.pipeline.balance.rebuilds if self.pipeline.balance
+                       else 0},
             "frame_health": self.health.counts(),
             "sinks": {getattr(s, "name", type(s).__name__): s.status() for s in self.sinks},
             "notes": dict(self.notes),

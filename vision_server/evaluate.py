@@ -87,6 +87,32 @@ def mjpg(img: np.ndarray, quality: int = 80) -> np.ndarray:
     return cv2.imdecode(buf, cv2.IMREAD_COLOR)
 
 
+def dimmed(img: np.ndarray, gains_bgr=(0.6, 0.66, 0.72)) -> np.ndarray:
+    """A frame as a darker, slightly warm exposure shows it (per-channel gains)."""
+    return np.clip(np.rint(img * np.asarray(gains_bgr, np.float32)), 0, 255).astype(np.uint8)
+
+
+def settle(pipeline, img: np.ndarray, timeout_s: float = 5.0) -> None:
+    """Frames of `img` until the pipeline's carpet balance has nothing more to change (it
+    samples every few frames and builds its tables in a thread), bounded in time."""
+    import time
+
+    from vision_server.detect.balance import PERIOD_FRAMES
+    from vision_server.frame import Frame
+
+    deadline = time.monotonic() + timeout_s
+    bal = pipeline.balance
+    while True:
+        before = bal.rebuilds if bal else 0
+        for _ in range(PERIOD_FRAMES + 1):
+            pipeline.process(Frame(0, 0.0, img))
+        while bal is not None and bal._building and time.monotonic() < deadline:
+            time.sleep(0.002)
+        pipeline.process(Frame(0, 0.0, img))  # takes up a table that is ready
+        if bal is None or bal.rebuilds == before or time.monotonic() > deadline:
+            return
+
+
 def replay_accuracy(world, pipeline, indices, effects=None, encode=None) -> dict:
     """The pipeline on frames `indices` of a simulated world (rendered with `effects`, then
     passed through `encode`, e.g. `mjpg`), against their ground truth: `Accuracy.summary()`."""

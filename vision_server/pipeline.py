@@ -13,6 +13,7 @@ import numpy as np
 
 from vision_server.config import Config
 from vision_server.detect import Detections, Detector, ScaleMap
+from vision_server.detect.balance import CarpetBalance
 from vision_server.detect.colors import ColorTable
 from vision_server.frame import Ball, Frame, FrameResult, Robot
 from vision_server.markers import MarkerLayout
@@ -95,6 +96,8 @@ class Pipeline:
         self.cfg = cfg
         self.layout = MarkerLayout.from_config(cfg.markers)
         self.colors = ColorTable.build(cfg.colors, self.layout)
+        self.balance = (CarpetBalance(cfg.colors, self.layout) if cfg.detect.carpet_balance
+                        else None)
         self.mask = field_polygon(cfg)
         self._mask_box = ((self.mask.min(axis=0), self.mask.max(axis=0))
                           if len(self.mask) == 4 and _axis_aligned(self.mask) else None)
@@ -125,6 +128,10 @@ class Pipeline:
             return res
         t1 = time.perf_counter()
         res.times.detect_s = t1 - t0
+        if self.balance is not None:
+            table = self.balance.observe(frame.bgr, self.colors)
+            if table is not None:  # built in a thread; used from the next frame on
+                self.colors = self.detector.colors = table
         try:
             self._map(det, res)
         except Exception as e:  # noqa: BLE001

@@ -30,12 +30,20 @@ class ColorTable:
     ball_id: int
     background_id: int  # the carpet
 
+    gains: tuple[float, float, float] = (1.0, 1.0, 1.0)  # camera B, G, R to configured
+
     @classmethod
-    def build(cls, colors: ColorsConfig, layout: MarkerLayout) -> ColorTable:
+    def build(cls, colors: ColorsConfig, layout: MarkerLayout,
+              gains: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> ColorTable:
+        """The table for a camera whose colours times `gains` (per channel) are the
+        configured ones: the HSV ranges are then matched on the corrected colours."""
         order = [*layout.team_colors, *layout.id_colors, "orange", "carpet", "line", "body"]
         names = ("none", *order)
         codes = np.arange(65536, dtype=np.uint16).view(np.uint8).reshape(256, 256, 2)
         bgr = cv2.cvtColor(codes, cv2.COLOR_BGR5652BGR)
+        g = np.asarray(gains, np.float32)
+        if not np.allclose(g, 1.0):
+            bgr = np.clip(np.rint(bgr * g), 0, 255).astype(np.uint8)
         hsv = cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV).reshape(-1, 3).astype(int)
         lut = np.zeros(65536, np.uint8)
         assigned = np.zeros(65536, bool)
@@ -54,10 +62,10 @@ class ColorTable:
             seed = SEED_BIT if cid <= 2 or name == "orange" else 0
             lut[match] = cid | seed
             assigned |= match
-            nominal.append(np.asarray(cc.bgr, float))
+            nominal.append(np.asarray(cc.bgr, float) / g)  # as this camera shows it
         n_id = len(layout.id_colors)
         return cls(lut, names, np.stack(nominal), (1, 2), tuple(range(3, 3 + n_id)),
-                   3 + n_id, 4 + n_id)
+                   3 + n_id, 4 + n_id, tuple(float(x) for x in g))
 
     def classify(self, bgr: np.ndarray) -> np.ndarray:
         """Class ids (with SEED_BIT) of a BGR image or of an (N, 3) pixel array."""
