@@ -106,7 +106,7 @@ def settle(pipeline, img: np.ndarray, timeout_s: float = 5.0) -> None:
         before = bal.rebuilds if bal else 0
         for _ in range(PERIOD_FRAMES + 1):
             pipeline.process(Frame(0, 0.0, img))
-        while bal is not None and bal._building and time.monotonic() < deadline:
+        while bal is not None and bal.building and time.monotonic() < deadline:
             time.sleep(0.002)
         pipeline.process(Frame(0, 0.0, img))  # takes up a table that is ready
         if bal is None or bal.rebuilds == before or time.monotonic() > deadline:

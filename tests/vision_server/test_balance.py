@@ -74,4 +74,4 @@ def test_a_frame_without_carpet_changes_nothing():
     white = np.full((120, 160, 3), 250, np.uint8)
     for _ in range(3 * PERIOD_FRAMES):
         assert bal.observe(white, table) is None
-    assert not bal._building and bal.rebuilds == 0
+    assert not bal.building and bal.rebuilds == 0

@@ -40,6 +40,11 @@ class CarpetBalance:
         self._lock = threading.Lock()
         self.rebuilds = 0
 
+    @property
+    def building(self) -> bool:
+        """A table is being built (it is taken up by a later `observe`)."""
+        return self._building
+
     def _positions(self, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
         if self._size != (h, w):
             rng = np.random.default_rng(12345)  # the same pixels every frame and run
