@@ -153,3 +153,31 @@ def test_scale_map_local_matrix():
     assert np.allclose(m[0], [[0.5, 0.001], [0.0, -1.0]], atol=1e-5)
     assert np.allclose(sm.at(np.array([[50.0, 50.0]])), 1 / np.sqrt(0.5), rtol=1e-4)
     assert ScaleMap((320, 240)).jac(np.zeros((1, 2))) is None
+
+
+@pytest.mark.parametrize("preset", ["default", "1280x1024"])
+def test_ball_with_a_highlight_and_on_a_line(preset):
+    # A lit ball shows a white highlight: it is still ball, and its centre must not be
+    # pulled away from it (leaving it out cost 0.3-0.5 cm). A field line is white too, and
+    # a ball lying across one must not be pulled towards it.
+    import cv2
+
+    from calib import setups
+
+    cfg = Config()
+    camera = setups.preset(preset)
+    pipe = Pipeline(cfg, OnnxMapper(fitted_model(preset)), "t")
+    errs = []
+    for x, y, spot in [(0.0, -40.0, False), (2.0, 25.0, False), (-2.5, 60.0, False),
+                       (40.0, -30.0, True), (-60.0, 20.0, True), (75.0, 55.0, True)]:
+        world = SimWorld(cfg, camera, Scene.fixed(LAYOUT, [], BallState(x, y, 2.135)))
+        img = world.frame(0).copy()
+        if spot:
+            u, v = camera.project(np.array([[x, y, 2.135]]))[0]
+            r_px = np.linalg.norm(camera.project(np.array([[x + 2.135, y, 2.135]]))[0] - (u, v))
+            cv2.circle(img, (round((u - 0.3 * r_px) * 16), round((v - 0.3 * r_px) * 16)),
+                       round(0.45 * r_px * 16), (245, 245, 245), -1, cv2.LINE_AA, 4)
+        res = pipe.process(Frame(0, 0.0, img))
+        assert res.ball is not None, (x, y, spot)
+        errs.append(math.hypot(res.ball.x_cm - x, res.ball.y_cm - y))
+    assert max(errs) < 0.35 and sum(errs) / len(errs) < 0.2, errs

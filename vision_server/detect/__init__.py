@@ -443,11 +443,24 @@ class Detector:
 
     def _ball(self, balls, win: Windows, robots: list[RobotObs], k: int = 1) -> BallObs | None:
         pts, s, r_px = balls
-        w = win.weight(np.uint8(self.colors.ball_id)) * win.disk(pts, 1.5 * r_px)
-        # The per-pixel work in one product; the few candidates' scores in plain floats
+        orange = win.weight(np.uint8(self.colors.ball_id))
+        mo = win.moments2(orange * win.disk(pts, 1.5 * r_px))
+        # The centre: the orange within the ball's radius (and its edge pixel) of the orange's
+        # centroid, and the white well inside it. A highlight on the ball is white (the line
+        # colour), and leaving it out would pull the centre away from it by up to half a
+        # centimetre; a field line is white too, but it only reaches that far in where the
+        # ball hides it.
+        with np.errstate(invalid="ignore", divide="ignore"):
+            c0 = np.where(mo[:, :1] > 0, win.centre + mo[:, 1:3] / mo[:, :1], pts)
+        white = win.weight(np.uint8(self.colors.background_id + 1))
+        for _ in range(2):  # the second from a centre that the highlight no longer pulls
+            _, c1 = win.sums(orange * win.disk(c0, r_px + 1.0)
+                             + white * win.disk(c0, 0.8 * r_px))
+            c0 = np.where(np.isfinite(c1), c1, c0)
+        # The per-pixel work in a few products; the few candidates' scores in plain floats
         # (numpy's per-call cost is most of the time on arrays of one or two).
-        mo = win.moments2(w).tolist()
-        centre, s_l, r_l = win.centre.tolist(), s.tolist(), r_px.tolist()
+        mo, centres = mo.tolist(), c0.tolist()
+        s_l, r_l = s.tolist(), r_px.tolist()
         robot_c = [o.centre_px for o in robots]
         near_px = self.layout.half  # orange on a robot's top is a misread marker, not the ball
         cfg = self.cfg
@@ -465,7 +478,7 @@ class Detector:
             if not (cfg.ball_min_fraction <= ratio <= cfg.ball_max_fraction
                     and roundness >= 0.35):
                 continue
-            cu, cv_ = centre[i][0] + mu, centre[i][1] + mv
+            cu, cv_ = centres[i]
             if any(math.hypot(cu - rc[0], cv_ - rc[1]) < near_px * s_l[i] for rc in robot_c):
                 continue
             score = min(ratio, 1 / ratio) * min(1.0, roundness / 0.7)
