@@ -39,6 +39,11 @@ def _full(p: tuple[float, float], k: int) -> tuple[float, float]:
     return (p[0] * k + (k - 1) / 2, p[1] * k + (k - 1) / 2)
 
 
+def _reduced(px: np.ndarray, k: int) -> np.ndarray:
+    """Points in full pixels, in pixels reduced k times (the inverse of `_full`)."""
+    return (px - (k - 1) / 2) / k
+
+
 @dataclass(frozen=True)
 class RobotObs:
     team: str
@@ -132,7 +137,7 @@ class Detector:
         self.cfg = cfg
         self.ball_r_cm = ball_diameter_cm / 2
         self.scale = scale
-        self._last_ball: np.ndarray | None = None
+        self._last_ball: tuple[float, float] | None = None  # in full pixels
         self._auto_scale = 0.0  # running px/cm estimate when there is no model
         self._probe: float | None = None  # px/cm at the image's centre
         self.reduction = 1  # the fine stage's, on the last frame (see `detect`)
@@ -228,7 +233,7 @@ class Detector:
         seeds_px = np.array(seeds_px, float).reshape(-1, 2)
         seeds_s = np.array(seeds_s, float)
         seeds_m = self._cm_per_px(seeds_px, seeds_s) * np.float32(red)
-        seeds_px, seeds_s = (seeds_px - (red - 1) / 2) / red, seeds_s / red
+        seeds_px, seeds_s = _reduced(seeds_px, red), seeds_s / red
         balls = self._ball_candidates(ball_cands, red)
         if not len(seeds_px) and balls is None:
             return Detections([], None, 0, 0)
@@ -278,7 +283,7 @@ class Detector:
         if not keep.any():
             return None
         s = s[keep] / k
-        return (pts[keep] - (k - 1) / 2) / k, s, self.ball_r_cm * s
+        return _reduced(pts[keep], k), s, self.ball_r_cm * s
 
     def _split(self, cls, u, v, area, step, k, n) -> list[list[tuple[float, float]]]:
         """Ways to split a blob that holds n team patches: lists of n centres each."""
@@ -452,7 +457,7 @@ class Detector:
         # ball hides it.
         with np.errstate(invalid="ignore", divide="ignore"):
             c0 = np.where(mo[:, :1] > 0, win.centre + mo[:, 1:3] / mo[:, :1], pts)
-        white = win.weight(np.uint8(self.colors.background_id + 1))
+        white = win.weight(np.uint8(self.colors.line_id))
         for _ in range(2):  # the second from a centre that the highlight no longer pulls
             _, c1 = win.sums(orange * win.disk(c0, r_px + 1.0)
                              + white * win.disk(c0, 0.8 * r_px))
@@ -483,13 +488,13 @@ class Detector:
                 continue
             score = min(ratio, 1 / ratio) * min(1.0, roundness / 0.7)
             if self._last_ball is not None:  # (kept in full pixels: k may change)
-                jump_cm = math.hypot(cu * k + (k - 1) / 2 - self._last_ball[0],
-                                     cv_ * k + (k - 1) / 2 - self._last_ball[1]) / max(
-                                         s_l[i] * k, 1e-9)
+                fu, fv = _full((cu, cv_), k)
+                jump_cm = math.hypot(fu - self._last_ball[0], fv - self._last_ball[1]) / max(
+                    s_l[i] * k, 1e-9)
                 score = score / (1.0 + jump_cm / 50.0)
             if score > best_score:
                 best, best_score = (cu, cv_), score
         if best is None:
             return None
-        self._last_ball = (best[0] * k + (k - 1) / 2, best[1] * k + (k - 1) / 2)
+        self._last_ball = _full(best, k)
         return BallObs(best, min(1.0, best_score))

@@ -67,6 +67,11 @@ class ColorTable:
         return cls(lut, names, np.stack(nominal), (1, 2), tuple(range(3, 3 + n_id)),
                    3 + n_id, 4 + n_id, tuple(float(x) for x in g))
 
+    @property
+    def line_id(self) -> int:
+        """The white lines' class (and a ball's highlight), next after the carpet's."""
+        return self.background_id + 1
+
     def classify(self, bgr: np.ndarray) -> np.ndarray:
         """Class ids (with SEED_BIT) of a BGR image or of an (N, 3) pixel array."""
         img = bgr if bgr.ndim == 3 else bgr.reshape(-1, 1, 3)
