@@ -1,14 +1,15 @@
 """Colour constancy from the carpet: darker, brighter or tinted scenes than the configured
 colours are followed by a colour table rebuilt in a thread for the camera's gains."""
 
+import functools
 import time
 
 import numpy as np
 import pytest
 
 from vision_server.config import Config, with_overrides
-from vision_server.detect.colors import ColorTable
-from vision_server.evaluate import replay_accuracy, settle
+from vision_server.detect.colors import SEED_BIT, ColorTable
+from vision_server.evaluate import dimmed, replay_accuracy, settle
 from vision_server.frame import Frame
 from vision_server.markers import MarkerLayout
 
@@ -16,8 +17,7 @@ LAYOUT = MarkerLayout.from_config(Config().markers)
 
 
 def _gain(g):
-    g = np.asarray(g, np.float32)
-    return lambda img: np.clip(np.rint(img * g), 0, 255).astype(np.uint8)
+    return functools.partial(dimmed, gains_bgr=g)
 
 
 def test_table_for_gains_reads_a_scaled_colour_as_its_class():
@@ -29,8 +29,8 @@ def test_table_for_gains_reads_a_scaled_colour_as_its_class():
         bgr = np.asarray(getattr(cfg.colors, name).bgr, float)
         seen = np.rint(bgr / gains).astype(np.uint8)[None]
         cid = table.names.index(name)
-        assert (table.classify(seen)[0] & 0x7F) == cid, name
-        assert (plain.classify(np.rint(bgr).astype(np.uint8)[None])[0] & 0x7F) == cid
+        assert (table.classify(seen)[0] & ~np.uint8(SEED_BIT)) == cid, name
+        assert (plain.classify(np.rint(bgr).astype(np.uint8)[None])[0] & ~np.uint8(SEED_BIT)) == cid
     assert np.allclose(table.nominal_bgr[table.background_id],
                        np.asarray(cfg.colors.carpet.bgr) / gains)
 

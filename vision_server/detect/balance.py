@@ -16,7 +16,7 @@ import threading
 import numpy as np
 
 from vision_server.config import ColorsConfig
-from vision_server.detect.colors import ColorTable
+from vision_server.detect.colors import SEED_BIT, ColorTable
 from vision_server.markers import MarkerLayout
 
 log = logging.getLogger(__name__)
@@ -64,7 +64,7 @@ class CarpetBalance:
             return None
         vv, uu = self._positions(*bgr.shape[:2])
         px = bgr[vv, uu]
-        carpet = px[(table.classify(px) & 0x7F) == table.background_id]
+        carpet = px[(table.classify(px) & ~np.uint8(SEED_BIT)) == table.background_id]
         if len(carpet) < MIN_CARPET_SHARE * SAMPLES:
             return None
         measured = np.median(carpet, axis=0)
