@@ -1,5 +1,5 @@
-"""The fine stage's windows: sums, disks and the border against brute force, and unmixing
-against blends of known colours."""
+"""The fine stage's windows: the border, unmixing against blends of known colours, and
+reduced windows against windows of the reduced image."""
 
 import numpy as np
 
@@ -19,35 +19,11 @@ def _frame(seed=0, h=60, w=80):
     return img
 
 
-def test_sums_and_disks_match_brute_force():
-    rng = np.random.default_rng(1)
-    img = _frame()
-    centres = np.array([[20.3, 25.7], [50.0, 30.2], [2.0, 3.0]])  # the last one at the edge
-    win = Windows(img, centres, 6, COLORS)
-    w = rng.random((3, win.n * win.n)).astype(np.float32)
-    m0, c = win.sums(w)
-    du, dv = win.duv
-    for i in range(3):
-        cu, cv = np.rint(centres[i])
-        assert np.isclose(m0[i], w[i].sum(), rtol=1e-5)
-        assert np.allclose(c[i], [(w[i] * (cu + du)).sum() / w[i].sum(),
-                                  (w[i] * (cv + dv)).sum() / w[i].sum()], atol=1e-3)
-    stacked_m0, stacked_c = win.sums(np.stack([w, 2 * w]))
-    assert np.allclose(stacked_m0[1], 2 * m0, rtol=1e-5) and np.allclose(stacked_c[0], c)
-    pt = np.array([[21.0, 24.0], [47.5, 33.0], [0.0, 0.0]])
-    radius = np.array([3.0, 4.5, 2.2])
-    disk = win.disk(pt, radius)
-    for i in range(3):
-        cu, cv = np.rint(centres[i])
-        want = (cu + du - pt[i, 0]) ** 2 + (cv + dv - pt[i, 1]) ** 2 < radius[i] ** 2
-        assert np.array_equal(disk[i], want)
-
-
 def test_pixels_beyond_the_image_are_no_marker():
     img = _frame()
     img[:4, :4] = COLORS.nominal_bgr[1]  # team colour in the corner
     win = Windows(img, np.array([[1.0, 1.0]]), 5, COLORS)
-    du, dv = win.duv
+    dv, du = (a.ravel() for a in np.mgrid[-5:6, -5:6])
     outside = (1 + du < 0) | (1 + dv < 0)
     assert not win.weight(np.uint8(1))[0][outside].any()
     assert win.weight(np.uint8(1))[0][~outside].sum() > 10

@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from vision_server.config import DetectConfig
+from vision_server.detect import kernels
 from vision_server.detect.colors import SEED_BIT, ColorTable
 from vision_server.detect.windows import Windows
 from vision_server.markers import MarkerLayout
@@ -150,6 +151,10 @@ class Detector:
         self._team_rect = (tp.a_min, tp.a_max, tp.b_min, tp.b_max)
         self._front_rect = (lp.a_min, lp.a_max, lay.right_patch.b_min, lp.b_max)
         self.n_classes = len(colors.names)
+        self._id_index = np.full(256, -1, np.int64)  # class -> index among the ID colours
+        self._id_index[list(colors.id_ids)] = np.arange(len(colors.id_ids))
+        self._geo = np.array([self._lever_cm, lay.half, self._a_team, *self._team_rect,
+                              *self._front_rect[:2], GROW_ACROSS_PX], float)
 
     # --- scale ---------------------------------------------------------------------------
 
@@ -322,77 +327,20 @@ class Detector:
             return [], 0
         lay = self.layout
         r = len(seeds)
-        team_w = win.weight(seed_cls[:, None].astype(np.uint8))
-        ids = np.array(self.colors.id_ids, np.uint8)[:, None, None]
-        id_ws = win.alpha * (win.c1 == ids) + win.beta * (win.c2 == ids)  # (n_ids, R, P)
-        id_all = id_ws.sum(0)
-        sp = s.astype(np.float32)
-
-        # 0: the team patch's core around the seed, then the ID colour around that, pulled
-        # towards its densest part (mean shift): a touching neighbour's ID squares are in the
-        # first ring too, but they lose the second.
-        _, t = win.sums(team_w * win.disk(seeds, 2.2 * sp))
-        _, f = win.sums(id_all * win.disk(t, (self._lever_cm + lay.half * 0.9) * sp))
-        m0, f_new = win.sums(id_all * win.disk(f, 0.8 * lay.half * math.sqrt(2) * sp))
-        f = np.where(m0[:, None] > 0, f_new, f)
-        # 1, 2: oriented masks of the patches in the current pose (they keep touching robots
-        # apart); the second pass starts from the first's pose. The masks reach most of a
-        # pixel beyond the patch edges, for the partial pixels. (Ending them at the edges
-        # across the robot, where a touching neighbour's patch lies, was tried: it costs
-        # isolated robots more than it gives touching ones.)
-        grow = (0.8 / sp)[:, None]  # a pixel's reach, in cm
-        grow_b = (GROW_ACROSS_PX / sp)[:, None]
-        a0, a1, b0, b1 = self._team_rect
-        fa0, fa1, _, _ = self._front_rect
-        # The team patch and the front half as one stack (2, R, P): weights, masks and sums
-        # for both in each call.
-        stacked = np.stack([team_w, id_all])
-        a_mid = np.array([a0 + a1, fa0 + fa1], np.float32)[:, None, None] / 2
-        a_half = np.array([a1 - a0, fa1 - fa0], np.float32)[:, None, None] / 2 + grow
-        b_mid, b_half = (b0 + b1) / 2, (b1 - b0) / 2 + grow_b
-        # a along the robot and b across it, in field cm from the marker's centre, are dot
-        # products of the pixel offset with M^T A and M^T B, where M is the local cm per
-        # pixel map, A the robot's axis in cm and B = +-A turned a quarter: the sign of
-        # det M keeps b > 0 on the image's left of the axis, where the votes expect it.
-        mj = cm_per_px.astype(np.float32)
-        sign = np.sign(mj[:, 0, 0] * mj[:, 1, 1] - mj[:, 0, 1] * mj[:, 1, 0])
-        turn = np.zeros((r, 2, 2), np.float32)  # A (as a row) @ turn = B
-        turn[:, 1, 0], turn[:, 0, 1] = sign, -sign
-        for _ in range(2):
-            axis = f - t
-            c = t + axis * (-self._a_team / self._lever_cm)
-            a_cm = (mj @ axis.astype(np.float32)[:, :, None])[:, :, 0]
-            a_cm /= np.maximum(np.linalg.norm(a_cm, axis=1, keepdims=True), 1e-9)
-            # rows A and B of each robot, times M: both directions for every row in one
-            # product with the pixel offsets
-            ab_cm = np.stack([a_cm, (a_cm[:, None, :] @ turn)[:, 0]], 1) @ mj  # (R, 2, 2)
-            dirs = ab_cm.transpose(1, 0, 2).reshape(2 * r, 2)
-            rel = (c - win.centre).astype(np.float32)
-            ab = dirs @ win.duv
-            a = ab[:r] - (rel * dirs[:r]).sum(1)[:, None]
-            b = ab[r:] - (rel * dirs[r:]).sum(1)[:, None]
-            masks = (np.abs(a - a_mid) <= a_half) & (np.abs(b - b_mid) <= b_half)
-            (team_area, id_area), (t, f) = win.sums(stacked * masks)
-        front_mask = masks[1]
-        # Votes: each ID colour's weight inside the left and the right square.
-        left = front_mask & (b > 0)
-        votes_l = (id_ws * left).sum(2).T
-        votes_r = (id_ws * front_mask).sum(2).T - votes_l
-        # Where the two squares differ in colour, the front point is the midpoint of each
-        # colour's own centroid, not their joint centroid: a colour that compression or
-        # lighting thins (magenta beside cyan) would pull the joint one sideways, and the
-        # heading with it. (The seam between them is unmixed, so each centroid is sub-pixel.)
-        kl, kr = np.argmax(votes_l, 1), np.argmax(votes_r, 1)
-        rows = np.arange(r)
-        # Each colour is taken in its own square and most of a pixel beyond the seam (a
-        # yellow-cyan seam that blurs into light green is then not counted as the other one).
-        (m_l, m_r), (f_l, f_r) = win.sums(np.stack([
-            id_ws[kl, rows] * (front_mask & (b > -grow_b)),
-            id_ws[kr, rows] * (front_mask & (b < grow_b))]))
-        mid = ((kl != kr) & (m_l > 0) & (m_r > 0))[:, None]
-        f = np.where(mid, (f_l + f_r) / 2, f)
-        lever_cm = np.linalg.norm((mj @ (f - t).astype(np.float32)[:, :, None])[:, :, 0],
-                                  axis=1)
+        # The steps, per robot (in `kernels.poses`):
+        # 0. the team patch's core around the seed, then the ID colour around that, pulled
+        #    towards its densest part (mean shift);
+        # 1, 2. oriented masks of the team patch and the front squares in the current pose,
+        #    laid out in cm through the local map, reaching most of a pixel beyond the patch
+        #    edges for the partial pixels (they keep touching robots apart); the second pass
+        #    starts from the first's pose. (Ending them at the edges across the robot, where
+        #    a touching neighbour's patch lies, was tried: it costs isolated robots more than
+        #    it gives touching ones.)
+        # 3. each ID colour's vote inside the left and the right square, and the front point
+        #    as the midpoint of each square's own colour's centroid.
+        t, f, team_area, id_area, votes_l, votes_r, lever_cm = kernels.poses(
+            win.c1, win.c2, win.alpha, win.half, win.centre, seeds, seed_cls, s,
+            cm_per_px.astype(float), self._id_index, self._geo)
         with np.errstate(invalid="ignore", divide="ignore"):
             purity = np.minimum(votes_l.max(1) / votes_l.sum(1), votes_r.max(1) / votes_r.sum(1))
             team_ratio = team_area / (self._team_area_cm2 * s * s)
@@ -405,7 +353,7 @@ class Detector:
         ok = (np.isfinite(conf) & (team_ratio >= lo) & (team_ratio <= hi) & (id_ratio >= lo)
               & (id_ratio <= hi) & (conf >= self.cfg.min_confidence))
         centre = t + (f - t) * (-self._a_team / self._lever_cm)
-        ids = np.argmax(votes_l, 1) * len(id_ws) + np.argmax(votes_r, 1)
+        ids = np.argmax(votes_l, 1) * votes_l.shape[1] + np.argmax(votes_r, 1)
         # Of the ways a merged blob was split, keep the one whose patterns read best.
         groups: dict[int, dict[int, list[int]]] = {}
         for i, ga in enumerate(alts or []):
@@ -448,22 +396,15 @@ class Detector:
 
     def _ball(self, balls, win: Windows, robots: list[RobotObs], k: int = 1) -> BallObs | None:
         pts, s, r_px = balls
-        orange = win.weight(np.uint8(self.colors.ball_id))
-        mo = win.moments2(orange * win.disk(pts, 1.5 * r_px))
         # The centre: the orange within the ball's radius (and its edge pixel) of the orange's
         # centroid, and the white well inside it. A highlight on the ball is white (the line
         # colour), and leaving it out would pull the centre away from it by up to half a
         # centimetre; a field line is white too, but it only reaches that far in where the
         # ball hides it.
-        with np.errstate(invalid="ignore", divide="ignore"):
-            c0 = np.where(mo[:, :1] > 0, win.centre + mo[:, 1:3] / mo[:, :1], pts)
-        white = win.weight(np.uint8(self.colors.line_id))
-        for _ in range(2):  # the second from a centre that the highlight no longer pulls
-            _, c1 = win.sums(orange * win.disk(c0, r_px + 1.0)
-                             + white * win.disk(c0, 0.8 * r_px))
-            c0 = np.where(np.isfinite(c1), c1, c0)
-        # The per-pixel work in a few products; the few candidates' scores in plain floats
-        # (numpy's per-call cost is most of the time on arrays of one or two).
+        mo, c0 = kernels.ball_moments(win.c1, win.c2, win.alpha, win.half, win.centre, pts, r_px,
+                                      self.colors.ball_id, self.colors.line_id)
+        # The few candidates' scores in plain floats (numpy's per-call cost is most of the time
+        # on arrays of one or two).
         mo, centres = mo.tolist(), c0.tolist()
         s_l, r_l = s.tolist(), r_px.tolist()
         robot_c = [o.centre_px for o in robots]
