@@ -1,8 +1,7 @@
 """Detection of robots and the ball in pixels, coarse to fine.
 
 1. Candidates: a class map of every `step`-th pixel (one BGR565 conversion and one table
-   lookup), whose team-colour and orange blobs are found with `findContours` (cheap, unlike
-   `connectedComponentsWithStats` on a whole frame).
+   lookup), whose team-colour and orange blobs are labelled in the same pass (`kernels`).
 2. All robot windows at full resolution in one batch: colour classes, then colour fractions
    per pixel (each pixel unmixed between its class and its neighbour's, with colours measured
    in the same window), so centroids are sub-pixel and blended seams do not read as a third
@@ -190,25 +189,19 @@ class Detector:
         # (more pixels than it needs): heading and position hardly change, the cost does.
         fine = self.cfg.fine_top_px
         red = self.reduction = int(max(1, top_px // fine)) if fine > 0 else 1
-        cls = self._class_map(bgr, step)
+        # The class of every step-th pixel (rows and columns): BGR565 of every step-th row (a
+        # view; each row is contiguous, so OpenCV reads it in place), then the table at every
+        # step-th column, and the team-colour and orange blobs labelled in the same pass.
+        code = cv2.cvtColor(bgr[::step], cv2.COLOR_BGR2BGR565).view(np.uint16)[:, ::step, 0]
+        cls, kinds, blobs = kernels.coarse(code, self.colors.lut, SEED_BIT)
         seeds: list[tuple[float, float, float, int]] = []  # u, v, area px, team class
         ball_cands: list[tuple[float, float, float]] = []
         ball_code = self.colors.ball_id | SEED_BIT
-        for cid in (1 | SEED_BIT, 2 | SEED_BIT, ball_code):
-            mask = cv2.compare(cls, cid, cv2.CMP_EQ)
-            contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-            for cnt in contours:
-                m = cv2.moments(cnt)
-                # polygon area of the pixel centres plus half the perimeter: the pixel count
-                area = (m["m00"] + 0.5 * cv2.arcLength(cnt, True) + 1.0) * step * step
-                if m["m00"] > 0:
-                    u, v = m["m10"] / m["m00"] * step, m["m01"] / m["m00"] * step
-                else:  # a speck or a sliver with no area: its first point will do
-                    u, v = float(cnt[0, 0, 0]) * step, float(cnt[0, 0, 1]) * step
-                if cid == ball_code:
-                    ball_cands.append((u, v, area))
-                else:
-                    seeds.append((u, v, area, cid & ~SEED_BIT))
+        for kind, (count, u, v) in zip(kinds.tolist(), blobs.tolist(), strict=True):
+            if kind == ball_code:
+                ball_cands.append((u * step, v * step, count * step * step))
+            else:
+                seeds.append((u * step, v * step, count * step * step, kind & ~SEED_BIT))
         centres = np.array([s_[:2] for s_ in seeds]).reshape(-1, 2)
         areas = np.array([s_[2] for s_ in seeds])
         sc = self._px_per_cm(centres, areas)
@@ -267,14 +260,6 @@ class Detector:
             if ball is not None:
                 ball = BallObs(_full(ball.px, red), ball.confidence)
         return Detections(robots, ball, r + len(ball_cands), dropped)
-
-    def _class_map(self, bgr: np.ndarray, step: int) -> np.ndarray:
-        """The class of every step-th pixel (rows and columns): BGR565 of every step-th row
-        (a view; each row is contiguous, so OpenCV reads it in place), looked up at every
-        step-th column through a strided view (copying a strided colour image costs ten
-        times more)."""
-        code = cv2.cvtColor(bgr[::step], cv2.COLOR_BGR2BGR565).view(np.uint16)[:, ::step, 0]
-        return np.take(self.colors.lut, code)
 
     def _ball_candidates(self, cands: list, k: int = 1):
         """(centres, px/cm, radius px) of the coarse orange blobs near the ball's size, in the

@@ -26,6 +26,98 @@ _JIT = {"cache": True, "nogil": True}
 
 
 @njit(**_JIT)
+def _root(parent, a):
+    while parent[a] != a:
+        parent[a] = parent[parent[a]]  # path halving
+        a = parent[a]
+    return a
+
+
+@njit(**_JIT)
+def coarse(code, lut, seed_bit):
+    """The class of each pixel of a coarse image (code: its BGR565 codes, lut: class by code)
+    and the 8-connected blobs of each seed class (the classes with `seed_bit` set), labelled
+    in the same pass (union-find over two rows of labels).
+
+    Returns the class map (h, w) and, per blob, its class (with seed_bit), pixel count and
+    mean column and row."""
+    h, w = code.shape
+    n_words = (h * w + 7) // 8
+    buf = np.empty(n_words * 8, np.uint8)
+    buf[h * w:] = 0
+    cls = buf[:h * w].reshape(h, w)
+    words = buf.view(np.uint64)
+    cap = h * w // 2 + 2
+    # (set when a label is made: zeroing arrays this size would cost more than the pass)
+    parent = np.empty(cap, np.int64)
+    count = np.empty(cap)
+    su = np.empty(cap)
+    sv = np.empty(cap)
+    kind = np.empty(cap, np.uint8)
+    labels = np.empty((2, w), np.int64)  # this row's and the row above's
+    for i in range(h):
+        for j in range(w):
+            cls[i, j] = lut[code[i, j]]  # (a loop of its own: the compiler vectorises it)
+    # Seeds are a few hundred pixels of tens of thousands: eight classes are tested at once.
+    mask = np.uint64(seed_bit) * np.uint64(0x0101010101010101)
+    n = 1
+    for q in range(n_words):
+        if not words[q] & mask:
+            continue
+        for p in range(q * 8, min(q * 8 + 8, h * w)):
+            i, j = p // w, p % w
+            row, above = i & 1, 1 - (i & 1)
+            c = cls[i, j]
+            if not c & seed_bit:
+                continue  # (its label is never read: neighbours are matched by class first)
+            lab = 0
+            # the neighbours already visited: left, and the three above
+            if j > 0 and cls[i, j - 1] == c:
+                lab = labels[row, j - 1]
+            if i > 0:
+                for jj in range(max(j - 1, 0), min(j + 2, w)):
+                    if cls[i - 1, jj] == c:
+                        other = labels[above, jj]
+                        if lab == 0:
+                            lab = other
+                        elif other != lab:
+                            ra, rb = _root(parent, lab), _root(parent, other)
+                            if ra != rb:
+                                parent[max(ra, rb)] = min(ra, rb)
+            if lab == 0:
+                lab = n
+                parent[n] = n
+                kind[n] = c
+                count[n] = su[n] = sv[n] = 0.0
+                n += 1
+            count[lab] += 1.0
+            su[lab] += j
+            sv[lab] += i
+            labels[row, j] = lab
+    # Each label's sums into its root's.
+    roots = 0
+    for a in range(n - 1, 0, -1):
+        r = _root(parent, a)
+        if r != a:
+            count[r] += count[a]
+            su[r] += su[a]
+            sv[r] += sv[a]
+        else:
+            roots += 1
+    out_kind = np.empty(roots, np.uint8)
+    out = np.empty((roots, 3))
+    k = 0
+    for a in range(1, n):
+        if parent[a] == a:
+            out_kind[k] = kind[a]
+            out[k, 0] = count[a]
+            out[k, 1] = su[a] / count[a]
+            out[k, 2] = sv[a] / count[a]
+            k += 1
+    return cls, out_kind, out
+
+
+@njit(**_JIT)
 def unmix(col, cls, nominal, bg, ball_id):
     """Colour fractions (c1, c2, alpha) of each window's pixels; see `windows._unmix`.
 
@@ -359,6 +451,7 @@ def ball_moments(c1, c2, alpha, half, centre, pts, r_px, ball_id, line_id):
 
 def warm_up() -> None:
     """Compile (or load from the disk cache) every kernel on a tiny input."""
+    coarse(np.zeros((2, 4), np.uint16)[:, ::2], np.zeros(65536, np.uint8), 0x80)  # (a view)
     col = np.zeros((1, 3, 3, 3), np.uint8)
     cls = np.ones((1, 3, 3), np.uint8)
     c1, c2, alpha = unmix(col, cls, np.zeros((9, 3)), np.uint8(7), np.uint8(6))
