@@ -12,7 +12,7 @@ import time
 import numpy as np
 
 from vision_server.config import Config
-from vision_server.detect import Detections, Detector, ScaleMap
+from vision_server.detect import Detections, Detector, ScaleMap, kernels
 from vision_server.detect.balance import CarpetBalance
 from vision_server.detect.colors import ColorTable
 from vision_server.frame import Ball, Frame, FrameResult, Robot
@@ -76,6 +76,7 @@ class Pipeline:
     """Frames to results. `set_mapper_` swaps the model: frame-loop thread only."""
 
     def __init__(self, cfg: Config, mapper=None, version: str = "") -> None:
+        kernels.warm_up()  # compiled before the first frame, not on it
         self.reconfigure_(cfg)
         self.errors = 0
         self._rlog = RateLimitedLog()
@@ -146,27 +147,28 @@ class Pipeline:
         return res
 
     def _pixels_only(self, det: Detections, res: FrameResult) -> None:
-        res.robots = [Robot(o.team, o.id, None, None, None, o.centre_px[0], o.centre_px[1],
-                            o.confidence) for o in det.robots]
-        b = det.ball
-        res.ball = Ball(None, None, b.px[0], b.px[1], b.confidence) if b else None
+        teams = self.layout.team_colors
+        res.robots = [Robot(teams[t], i, None, None, None, c[0], c[1], q) for t, i, c, q in zip(
+            det.team.tolist(), det.id.tolist(), det.centre_px.tolist(), det.confidence.tolist(),
+            strict=True)]
+        b = det.ball_px
+        res.ball = Ball(None, None, b[0], b[1], det.ball_confidence) if b else None
 
     def _map(self, det: Detections, res: FrameResult) -> None:
         if self.mapper is None:
             self._pixels_only(det, res)
             return
-        n = len(det.robots)
-        pts = [o.centre_px for o in det.robots] + [o.rear_px for o in det.robots] + \
-              [o.front_px for o in det.robots]
-        z = [self.robot_z_cm] * (3 * n)
-        if det.ball is not None:
-            pts.append(det.ball.px)
-            z.append(self.ball_z_cm)
-        if not pts:
+        n = len(det.team)
+        parts = [det.centre_px, det.rear_px, det.front_px]
+        if det.ball_px is not None:
+            parts.append(np.array([det.ball_px]))
+        px = np.concatenate(parts)
+        if not len(px):
             return
-        px = np.asarray(pts, float)
+        z = np.full(len(px), self.robot_z_cm)
+        z[3 * n:] = self.ball_z_cm
         # All of a frame's points in one run of the model, then down from their heights.
-        field = self.mapper(px, np.asarray(z))
+        field = self.mapper(px, z)
         valid = self.mapper.valid(px) if hasattr(self.mapper, "valid") else np.ones(len(px),
                                                                                     bool)
         inside = (points_in_polygon(self.mask, field, self._mask_box) & valid
@@ -174,19 +176,20 @@ class Pipeline:
         # Plain floats from here on (numpy scalars cost more than the arithmetic).
         rear, front = field[n:2 * n], field[2 * n:3 * n]
         theta = np.arctan2(front[:, 1] - rear[:, 1], front[:, 0] - rear[:, 0]).tolist()
-        centre, ok = field[:n].tolist(), inside.tolist()
+        centre, ok, pix = field[:n].tolist(), inside.tolist(), det.centre_px.tolist()
+        teams = self.layout.team_colors
         robots = []
-        for i, o in enumerate(det.robots):
+        for i, (t, rid, q) in enumerate(zip(det.team.tolist(), det.id.tolist(),
+                                            det.confidence.tolist(), strict=True)):
             if not ok[i]:
                 res.outside_mask += 1
                 continue
-            robots.append(Robot(o.team, o.id, centre[i][0], centre[i][1], theta[i],
-                                o.centre_px[0], o.centre_px[1], o.confidence))
+            robots.append(Robot(teams[t], rid, centre[i][0], centre[i][1], theta[i], pix[i][0],
+                                pix[i][1], q))
         res.robots = robots
-        if det.ball is not None:
-            if inside[-1]:
-                b = field[-1]
-                res.ball = Ball(float(b[0]), float(b[1]), det.ball.px[0], det.ball.px[1],
-                                det.ball.confidence)
+        if det.ball_px is not None:
+            if ok[-1]:
+                b = field[-1].tolist()
+                res.ball = Ball(b[0], b[1], det.ball_px[0], det.ball_px[1], det.ball_confidence)
             else:
                 res.outside_mask += 1

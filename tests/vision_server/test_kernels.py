@@ -37,3 +37,39 @@ def test_coarse_with_no_seed_at_all():
     cls, kinds, blobs = kernels.coarse(np.zeros((4, 4), np.uint16), np.zeros(65536, np.uint8),
                                        SEED_BIT)
     assert not cls.any() and len(kinds) == 0 and blobs.shape == (0, 3)
+
+
+_DETECT_AFTER_WARM_UP = """
+from calib import setups
+from vision_server.config import Config
+from vision_server.detect import kernels
+from vision_server.frame import Frame
+from vision_server.pipeline import Pipeline
+from vision_server.sim import SimWorld
+from vision_server.startup import fit_sim_mapper
+
+kernels.warm_up()
+before = {name: len(getattr(kernels, name).signatures) for name in kernels.KERNELS}
+assert all(before.values()), before
+cfg = Config()
+for camera in ("default", "1280x1024"):
+    world = SimWorld(cfg, setups.preset(camera))
+    for mapper in (fit_sim_mapper(cfg, world), None):
+        pipe = Pipeline(cfg, mapper)
+        for i in range(3):
+            assert pipe.process(Frame(i, 0.0, world.frame(i * 11))).robots
+after = {name: len(getattr(kernels, name).signatures) for name in kernels.KERNELS}
+assert after == before, (before, after)
+"""
+
+
+def test_warm_up_compiles_every_signature_the_detector_uses():
+    # A kernel compiled on the first frame would stall it for seconds: after warm_up, a
+    # detection with and without a model, at full and at reduced windows, compiles nothing
+    # more. (In a process of its own: the other tests compile signatures of their own.)
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", _DETECT_AFTER_WARM_UP], capture_output=True,
+                         text=True, timeout=240)
+    assert out.returncode == 0, out.stderr[-2000:]

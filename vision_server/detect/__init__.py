@@ -33,10 +33,10 @@ from vision_server.markers import MarkerLayout
 GROW_ACROSS_PX = 0.8
 
 
-def _full(p: tuple[float, float], k: int) -> tuple[float, float]:
-    """A point in pixels reduced k times, in full pixels (reduced pixel i covers k i .. k i +
+def _full(px: np.ndarray, k: int) -> np.ndarray:
+    """Points in pixels reduced k times, in full pixels (reduced pixel i covers k i .. k i +
     k - 1, so its centre is at k i + (k - 1) / 2)."""
-    return (p[0] * k + (k - 1) / 2, p[1] * k + (k - 1) / 2)
+    return px * k + (k - 1) / 2
 
 
 def _reduced(px: np.ndarray, k: int) -> np.ndarray:
@@ -44,28 +44,25 @@ def _reduced(px: np.ndarray, k: int) -> np.ndarray:
     return (px - (k - 1) / 2) / k
 
 
-@dataclass(frozen=True)
-class RobotObs:
-    team: str
-    id: int
-    rear_px: tuple[float, float]  # team patch centre
-    front_px: tuple[float, float]  # centre of the two ID patches
-    centre_px: tuple[float, float]  # centre of the marker (the robot's top)
-    confidence: float
-
-
-@dataclass(frozen=True)
-class BallObs:
-    px: tuple[float, float]
-    confidence: float
-
-
 @dataclass
 class Detections:
-    robots: list[RobotObs]
-    ball: BallObs | None
+    """A frame's robots, as arrays in pixels (R rows), and its ball."""
+
+    team: np.ndarray  # (R,) index into the layout's team colours
+    id: np.ndarray  # (R,)
+    rear_px: np.ndarray  # (R, 2) the team patch's centre
+    front_px: np.ndarray  # (R, 2) the centre of the two ID patches
+    centre_px: np.ndarray  # (R, 2) the centre of the marker (the robot's top)
+    confidence: np.ndarray  # (R,)
+    ball_px: tuple[float, float] | None = None
+    ball_confidence: float = 0.0
     candidates: int = 0
     dropped: int = 0  # patterns seen but not published (ambiguous, incomplete, duplicate)
+
+    @classmethod
+    def none(cls) -> Detections:
+        no = np.zeros((0, 2))
+        return cls(np.zeros(0, int), np.zeros(0, int), no, no, no, np.zeros(0))
 
 
 class ScaleMap:
@@ -100,26 +97,23 @@ class ScaleMap:
                 s = np.where(good, s, np.nanmedian(s[good]))
                 jac[~good] = np.median(jac[good], axis=0)
                 self.grid = s.reshape(nv, nu)
-                self.jac_grid = jac.reshape(nv, nu, 2, 2).astype(np.float32)
+                self.jac_grid = jac.reshape(nv, nu, 2, 2)
                 self._sx, self._sy = (nu - 1) / max(w - 1, 1), (nv - 1) / max(h - 1, 1)
 
-    def _cells(self, px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        # (np.clip costs ten times minimum and maximum on a few points)
-        i = np.minimum(np.maximum(np.rint(px[:, 1] * self._sy), 0), self.grid.shape[0] - 1)
-        j = np.minimum(np.maximum(np.rint(px[:, 0] * self._sx), 0), self.grid.shape[1] - 1)
-        return i.astype(int), j.astype(int)
+    def lookup(self, px: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """Pixels per cm (N,) and field cm per pixel (N, 2, 2; None without a model) at each
+        point."""
+        px = np.ascontiguousarray(np.asarray(px, float).reshape(-1, 2))
+        if self.grid is None:
+            return np.full(len(px), self.default), None
+        return kernels.grid_lookup(self.grid, self.jac_grid, px, self._sx, self._sy)
 
     def at(self, px: np.ndarray) -> np.ndarray:
-        px = np.asarray(px, float).reshape(-1, 2)
-        if self.grid is None:
-            return np.full(len(px), self.default)
-        return self.grid[self._cells(px)]
+        return self.lookup(px)[0]
 
     def jac(self, px: np.ndarray) -> np.ndarray | None:
         """(N, 2, 2) field centimetres per pixel at each point; None without a model."""
-        if self.grid is None:
-            return None
-        return self.jac_grid[self._cells(np.asarray(px, float).reshape(-1, 2))]
+        return self.lookup(px)[1]
 
     @property
     def known(self) -> bool:
@@ -137,7 +131,7 @@ class Detector:
         self.cfg = cfg
         self.ball_r_cm = ball_diameter_cm / 2
         self.scale = scale
-        self._last_ball: tuple[float, float] | None = None  # in full pixels
+        self._last_ball = np.full(2, np.nan)  # in full pixels (NaN: none yet)
         self._auto_scale = 0.0  # running px/cm estimate when there is no model
         self._probe: float | None = None  # px/cm at the image's centre
         self.reduction = 1  # the fine stage's, on the last frame (see `detect`)
@@ -154,126 +148,118 @@ class Detector:
         self._id_index[list(colors.id_ids)] = np.arange(len(colors.id_ids))
         self._geo = np.array([self._lever_cm, lay.half, self._a_team, *self._team_rect,
                               *self._front_rect[:2], GROW_ACROSS_PX], float)
+        self._limits = np.array([self._team_area_cm2, self._id_area_cm2, cfg.min_patch_fraction,
+                                 cfg.max_patch_fraction, cfg.min_confidence], float)
+        self._ball_area_cm2 = math.pi * self.ball_r_cm ** 2
 
     # --- scale ---------------------------------------------------------------------------
 
-    def _px_per_cm(self, px: np.ndarray, coarse_areas_px: np.ndarray) -> np.ndarray:
-        if self.scale.known:
-            return self.scale.at(px)
-        # No model: the team patches' own size tells the scale (smoothed over frames).
-        if len(coarse_areas_px):
-            est = math.sqrt(float(np.median(coarse_areas_px)) / self._team_area_cm2)
-            self._auto_scale = est if not self._auto_scale else 0.9 * self._auto_scale + 0.1 * est
-        return np.full(len(px), self._auto_scale or 1.0)
-
-    def _cm_per_px(self, px: np.ndarray, s: np.ndarray) -> np.ndarray:
-        """(N, 2, 2) field cm per pixel at px: the model's, else 1 / s (pixels per cm) in
-        every direction."""
-        m = self.scale.jac(px)
-        if m is None:
-            m = np.eye(2, dtype=np.float32)[None] / np.maximum(s, 1e-9).astype(
-                np.float32)[:, None, None]
-        return m
+    def _scales(self, px: np.ndarray, team_areas_px: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels per cm (N,) and field cm per pixel (N, 2, 2) at each point: the model's,
+        else (no model) the team patches' own size tells the scale (smoothed over frames),
+        the same in every direction."""
+        s, jac = self.scale.lookup(px)
+        if not self.scale.known:
+            if len(team_areas_px):
+                est = math.sqrt(float(np.median(team_areas_px)) / self._team_area_cm2)
+                self._auto_scale = est if not self._auto_scale else (0.9 * self._auto_scale
+                                                                     + 0.1 * est)
+            s = np.full(len(px), self._auto_scale or 1.0)
+        if jac is None:
+            jac = np.eye(2)[None] / np.maximum(s, 1e-9)[:, None, None]
+        return s, jac
 
     # --- the frame -----------------------------------------------------------------------
 
-    def detect(self, bgr: np.ndarray) -> Detections:
-        h, w = bgr.shape[:2]
+    def _steps(self, size: tuple[int, int]) -> tuple[int, int]:
+        """The coarse map's step and the fine stage's reduction, from the marker's size at
+        the image's centre."""
+        w, h = size
         if self._probe is None or not self.scale.known:
             self._probe = self.scale.at(np.array([[w / 2, h / 2]]))[0] if self.scale.known else (
                 self._auto_scale or 0.0)
-        probe = self._probe
-        top_px = self.layout.size_cm * probe if probe > 0 else 12.0
+        top_px = self.layout.size_cm * self._probe if self._probe > 0 else 12.0
         step = int(max(1, min(8, top_px // 5)))
         # The fine stage works on windows reduced `red` times where the marker's top is large
         # (more pixels than it needs): heading and position hardly change, the cost does.
         fine = self.cfg.fine_top_px
-        red = self.reduction = int(max(1, top_px // fine)) if fine > 0 else 1
+        red = int(max(1, top_px // fine)) if fine > 0 else 1
+        return step, red
+
+    def detect(self, bgr: np.ndarray) -> Detections:
+        step, red = self._steps((bgr.shape[1], bgr.shape[0]))
+        self.reduction = red
+        cfg, lay = self.cfg, self.layout
         # The class of every step-th pixel (rows and columns): BGR565 of every step-th row (a
         # view; each row is contiguous, so OpenCV reads it in place), then the table at every
         # step-th column, and the team-colour and orange blobs labelled in the same pass.
         code = cv2.cvtColor(bgr[::step], cv2.COLOR_BGR2BGR565).view(np.uint16)[:, ::step, 0]
         cls, kinds, blobs = kernels.coarse(code, self.colors.lut, SEED_BIT)
-        seeds: list[tuple[float, float, float, int]] = []  # u, v, area px, team class
-        ball_cands: list[tuple[float, float, float]] = []
+        blobs *= (step * step, step, step)  # in full pixels
         ball_code = self.colors.ball_id | SEED_BIT
-        for kind, (count, u, v) in zip(kinds.tolist(), blobs.tolist(), strict=True):
-            if kind == ball_code:
-                ball_cands.append((u * step, v * step, count * step * step))
-            else:
-                seeds.append((u * step, v * step, count * step * step, kind & ~SEED_BIT))
-        centres = np.array([s_[:2] for s_ in seeds]).reshape(-1, 2)
-        areas = np.array([s_[2] for s_ in seeds])
-        sc = self._px_per_cm(centres, areas)
-        expect = self._team_area_cm2 * sc * sc
-        ratio = areas / np.maximum(expect, 1e-9)
-        seeds_px, seeds_cls, seeds_s, seeds_alt = [], [], [], []
-        for i, (u, v, area, k) in enumerate(seeds):
-            if ratio[i] < self.cfg.min_patch_fraction * 0.5:
-                continue  # a speck, not a patch
-            n = int(round(ratio[i])) if ratio[i] > 1.6 else 1
-            if n > 1:
-                # Several same-team patches in one blob (touching robots): split it. Where
-                # the blob's shape leaves two ways to split it, both go to the fine stage and
-                # the one whose patterns read best wins.
-                for alt, centres in enumerate(self._split(cls, u, v, area, step, k, n)):
-                    for c in centres:
-                        seeds_px.append(c)
-                        seeds_cls.append(k)
-                        seeds_s.append(sc[i])
-                        seeds_alt.append((i, alt))
-            else:
-                seeds_px.append((u, v))
-                seeds_cls.append(k)
-                seeds_s.append(sc[i])
-                seeds_alt.append(None)
+        s, jac = self._scales(blobs[:, 1:], blobs[kinds != ball_code, 0])
+        role = kernels.plan(kinds, blobs, s, ball_code, self._team_area_cm2,
+                            cfg.min_patch_fraction * 0.5, self._ball_area_cm2,
+                            0.3 * cfg.ball_min_fraction, 2 * cfg.ball_max_fraction)
+        seed_idx = np.flatnonzero(role > 0)
+        ball_idx = np.flatnonzero(role < 0)
+        alts = None
+        if (role > 1).any():
+            seed_idx, seeds_px, alts = self._split_blobs(cls, kinds, blobs, role, seed_idx, step)
+        else:
+            seeds_px = blobs[seed_idx, 1:]
+        r, nb = len(seed_idx), len(ball_idx)
+        if not r and not nb:
+            return Detections.none()
         # From here on in the fine stage's pixels (reduced `red` times; see `Windows`).
-        seeds_px = np.array(seeds_px, float).reshape(-1, 2)
-        seeds_s = np.array(seeds_s, float)
-        seeds_m = self._cm_per_px(seeds_px, seeds_s) * np.float32(red)
-        seeds_px, seeds_s = _reduced(seeds_px, red), seeds_s / red
-        balls = self._ball_candidates(ball_cands, red)
-        if not len(seeds_px) and balls is None:
-            return Detections([], None, 0, 0)
-        # One batch of full-resolution windows for the robots and the ball candidates.
-        lay = self.layout
-        r = len(seeds_px)
+        seeds_s = s[seed_idx] / red
+        centres = _reduced(np.concatenate([seeds_px, blobs[ball_idx, 1:]]), red)
+        ball_s = s[ball_idx] / red
+        ball_r = self.ball_r_cm * ball_s
+        # One batch of windows for the robots and the ball candidates: the marker lies within
+        # 7.2 cm of its team patch's centre (lever / 2 + half-diagonal).
         half = 0
         if r:
-            # The marker lies within 7.2 cm of its team patch's centre (lever/2 +
-            # half-diagonal).
             half = int(math.ceil(float(seeds_s.max()) * (0.5 * self._lever_cm
                                                          + lay.half * math.sqrt(2)) + 1.5))
-        centres = seeds_px
-        if balls is not None:
-            half = max(half, int(math.ceil(float(balls[2].max()) * 1.6 + 2)))
-            centres = np.concatenate([seeds_px, balls[0]])
+        if nb:
+            half = max(half, int(math.ceil(float(ball_r.max()) * 1.6 + 2)))
         win = Windows(bgr, centres, half, self.colors, red)
-        robots, dropped = self._robots(seeds_px, np.array(seeds_cls, int), seeds_s, seeds_m,
-                                       win.rows(slice(0, r)), seeds_alt)
-        ball = None
-        if balls is not None:
-            ball = self._ball(balls, win.rows(slice(r, None)), robots, red)
+        det = Detections.none()
+        det.candidates = r + nb
+        if r:
+            self._robots(det, centres[:r], (kinds[seed_idx] & ~np.uint8(SEED_BIT)).astype(np.int64),
+                         seeds_s, jac[seed_idx] * red, win.rows(slice(0, r)), alts)
+        if nb:
+            self._ball(det, centres[r:], ball_s, ball_r, win.rows(slice(r, None)), red)
         if red > 1:
-            robots = [RobotObs(o.team, o.id, _full(o.rear_px, red), _full(o.front_px, red),
-                               _full(o.centre_px, red), o.confidence) for o in robots]
-            if ball is not None:
-                ball = BallObs(_full(ball.px, red), ball.confidence)
-        return Detections(robots, ball, r + len(ball_cands), dropped)
+            for name in ("rear_px", "front_px", "centre_px"):
+                setattr(det, name, _full(getattr(det, name), red))
+            if det.ball_px is not None:
+                det.ball_px = tuple(_full(np.array(det.ball_px), red).tolist())
+        return det
 
-    def _ball_candidates(self, cands: list, k: int = 1):
-        """(centres, px/cm, radius px) of the coarse orange blobs near the ball's size, in the
-        fine stage's pixels (reduced k times)."""
-        if not cands:
-            return None
-        pts = np.array([[c[0], c[1]] for c in cands])
-        s = self._px_per_cm(pts, np.zeros(0))
-        area0 = np.array([c[2] for c in cands]) / (math.pi * (self.ball_r_cm * s) ** 2)
-        keep = (area0 > 0.3 * self.cfg.ball_min_fraction) & (area0 < 2 * self.cfg.ball_max_fraction)
-        if not keep.any():
-            return None
-        s = s[keep] / k
-        return _reduced(pts[keep], k), s, self.ball_r_cm * s
+    def _split_blobs(self, cls, kinds, blobs, role, seed_idx, step):
+        """Seeds where some blobs hold several same-team patches (touching robots): each such
+        blob split. Where the blob's shape leaves two ways to split it, both go to the fine
+        stage and the one whose patterns read best wins (`alts`: per seed, (blob, way) or
+        None)."""
+        idx, pts, alts = [], [], []
+        for i in seed_idx.tolist():
+            if role[i] == 1:
+                idx.append(i)
+                pts.append(blobs[i, 1:])
+                alts.append(None)
+                continue
+            k = int(kinds[i]) & ~SEED_BIT
+            area, u, v = blobs[i].tolist()
+            for alt, way in enumerate(self._split(cls, u, v, area, step, k, int(role[i]))):
+                for c in way:
+                    idx.append(i)
+                    pts.append(c)
+                    alts.append((i, alt))
+        return np.array(idx, int), np.array(pts, float).reshape(-1, 2), alts
 
     def _split(self, cls, u, v, area, step, k, n) -> list[list[tuple[float, float]]]:
         """Ways to split a blob that holds n team patches: lists of n centres each."""
@@ -303,18 +289,15 @@ class Detector:
         _, _, cen = cv2.kmeans(pts, n, None, crit, 3, cv2.KMEANS_PP_CENTERS)
         return [[tuple(c) for c in cen]]
 
-    def _robots(self, seeds: np.ndarray, seed_cls: np.ndarray, s: np.ndarray,
-                cm_per_px: np.ndarray, win: Windows, alts: list | None = None
-                ) -> tuple[list[RobotObs], int]:
-        """Robots from team seeds; s is pixels per cm and cm_per_px the (R, 2, 2) local
-        map from pixel offsets to field cm at each seed (both in the windows' pixels)."""
-        if len(seeds) == 0:
-            return [], 0
-        lay = self.layout
-        r = len(seeds)
+    def _robots(self, det: Detections, seeds: np.ndarray, seed_cls: np.ndarray, s: np.ndarray,
+                cm_per_px: np.ndarray, win: Windows, alts: list | None) -> None:
+        """The robots of team seeds into det; s is pixels per cm and cm_per_px the (R, 2, 2)
+        local map from pixel offsets to field cm at each seed (both in the windows' pixels).
+        """
         # The steps, per robot (in `kernels.poses`):
         # 0. the team patch's core around the seed, then the ID colour around that, pulled
-        #    towards its densest part (mean shift);
+        #    towards its densest part (mean shift): a touching neighbour's ID squares are in
+        #    the first ring too, but they lose the second;
         # 1, 2. oriented masks of the team patch and the front squares in the current pose,
         #    laid out in cm through the local map, reaching most of a pixel beyond the patch
         #    edges for the partial pixels (they keep touching robots apart); the second pass
@@ -324,30 +307,32 @@ class Detector:
         # 3. each ID colour's vote inside the left and the right square, and the front point
         #    as the midpoint of each square's own colour's centroid.
         t, f, team_area, id_area, votes_l, votes_r, lever_cm = kernels.poses(
-            win.c1, win.c2, win.alpha, win.half, win.centre, seeds, seed_cls, s,
-            cm_per_px.astype(float), self._id_index, self._geo)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            purity = np.minimum(votes_l.max(1) / votes_l.sum(1), votes_r.max(1) / votes_r.sum(1))
-            team_ratio = team_area / (self._team_area_cm2 * s * s)
-            id_ratio = id_area / (self._id_area_cm2 * s * s)
-            lever_ratio = lever_cm / self._lever_cm
-            conf = np.minimum.reduce([purity, 1 - np.abs(lever_ratio - 1),
-                                      np.minimum(team_ratio, 1 / team_ratio),
-                                      np.minimum(id_ratio, 1 / id_ratio)])
-        lo, hi = self.cfg.min_patch_fraction, self.cfg.max_patch_fraction
-        ok = (np.isfinite(conf) & (team_ratio >= lo) & (team_ratio <= hi) & (id_ratio >= lo)
-              & (id_ratio <= hi) & (conf >= self.cfg.min_confidence))
-        centre = t + (f - t) * (-self._a_team / self._lever_cm)
-        ids = np.argmax(votes_l, 1) * votes_l.shape[1] + np.argmax(votes_r, 1)
-        # Of the ways a merged blob was split, keep the one whose patterns read best.
+            win.c1, win.c2, win.alpha, win.half, win.centre, seeds, seed_cls, s, cm_per_px,
+            self._id_index, self._geo)
+        conf, ok, ids, centre = kernels.judge(t, f, team_area, id_area, votes_l, votes_r,
+                                              lever_cm, s, self._geo, self._limits)
+        n_alt_seeds = self._best_splits(alts, ok, conf) if alts else 0
+        keep = kernels.select(ok, conf, centre, s, seed_cls, ids, 0.75 * self.layout.size_cm)
+        idx = np.flatnonzero(keep)
+        det.team = seed_cls[idx] - 1
+        det.id = ids[idx]
+        det.rear_px, det.front_px, det.centre_px = t[idx], f[idx], centre[idx]
+        det.confidence = conf[idx]
+        det.dropped = len(seeds) - n_alt_seeds - len(idx)
+
+    @staticmethod
+    def _best_splits(alts: list, ok: np.ndarray, conf: np.ndarray) -> int:
+        """Of the ways a merged blob was split, keep the one whose patterns read best: the
+        others' seeds are no longer ok. Returns how many seeds that set aside."""
         groups: dict[int, dict[int, list[int]]] = {}
-        for i, ga in enumerate(alts or []):
+        for i, ga in enumerate(alts):
             if ga is not None:
                 groups.setdefault(ga[0], {}).setdefault(ga[1], []).append(i)
         n_alt_seeds = 0
         for ways in groups.values():
             if len(ways) < 2:
                 continue
+
             def score(members):
                 return float(np.mean(np.where(ok[members], conf[members], -1.0)))
             best = max(ways, key=lambda a: score(ways[a]))
@@ -355,72 +340,27 @@ class Detector:
                 if a != best:
                     ok[members] = False
                     n_alt_seeds += len(members)
-        # Two tops cannot overlap: centres closer than most of a side mean that one pose was
-        # pulled onto a touching neighbour's patches; the less certain one is not published.
-        idx = np.flatnonzero(ok)
-        if len(idx) > 1:
-            cc = centre[idx]
-            dist = np.linalg.norm(cc[:, None] - cc[None], axis=2) / s[idx][:, None]
-            np.fill_diagonal(dist, np.inf)
-            close = dist < 0.75 * lay.size_cm
-            for a_, b_ in zip(*np.nonzero(np.triu(close)), strict=True) if close.any() else ():
-                ok[idx[a_ if conf[idx[a_]] < conf[idx[b_]] else b_]] = False
-        out: list[RobotObs] = []
-        keys: dict[tuple[str, int], int] = {}
-        tl, fl, cl, confl = t.tolist(), f.tolist(), centre.tolist(), conf.tolist()
-        for i in np.flatnonzero(ok).tolist():
-            key = (lay.team_colors[seed_cls[i] - 1], int(ids[i]))
-            keys[key] = keys.get(key, 0) + 1
-            out.append(RobotObs(key[0], key[1], tuple(tl[i]), tuple(fl[i]), tuple(cl[i]),
-                                confl[i]))
-        # The same pattern twice: which one is real would be a guess, so neither is published.
-        kept = [o for o in out if keys[(o.team, o.id)] == 1]
-        return kept, r - n_alt_seeds - len(kept)
+        return n_alt_seeds
 
     # --- ball ----------------------------------------------------------------------------
 
-    def _ball(self, balls, win: Windows, robots: list[RobotObs], k: int = 1) -> BallObs | None:
-        pts, s, r_px = balls
+    def _ball(self, det: Detections, pts: np.ndarray, s: np.ndarray, r_px: np.ndarray,
+              win: Windows, k: int) -> None:
+        """The best of the ball candidates (centres pts, s pixels per cm, radius r_px, all in
+        pixels reduced k times) into det."""
         # The centre: the orange within the ball's radius (and its edge pixel) of the orange's
         # centroid, and the white well inside it. A highlight on the ball is white (the line
         # colour), and leaving it out would pull the centre away from it by up to half a
         # centimetre; a field line is white too, but it only reaches that far in where the
         # ball hides it.
-        mo, c0 = kernels.ball_moments(win.c1, win.c2, win.alpha, win.half, win.centre, pts, r_px,
-                                      self.colors.ball_id, self.colors.line_id)
-        # The few candidates' scores in plain floats (numpy's per-call cost is most of the time
-        # on arrays of one or two).
-        mo, centres = mo.tolist(), c0.tolist()
-        s_l, r_l = s.tolist(), r_px.tolist()
-        robot_c = [o.centre_px for o in robots]
-        near_px = self.layout.half  # orange on a robot's top is a misread marker, not the ball
+        mo, centres = kernels.ball_moments(win.c1, win.c2, win.alpha, win.half, win.centre, pts,
+                                           r_px, self.colors.ball_id, self.colors.line_id)
         cfg = self.cfg
-        best, best_score = None, 0.0
-        for i, (m0, m1u, m1v, m2u, m2v, m2uv) in enumerate(mo):
-            if not m0 > 0:
-                continue
-            mu, mv = m1u / m0, m1v / m0
-            suu, svv, suv = m2u / m0 - mu * mu, m2v / m0 - mv * mv, m2uv / m0 - mu * mv
-            # Roundness: the ratio of the second moments' eigenvalues (a seam is long and thin).
-            tr, det = suu + svv, suu * svv - suv * suv
-            disc = math.sqrt(max(tr * tr / 4 - det, 0.0))
-            roundness = (tr / 2 - disc) / (tr / 2 + disc) if tr > 0 else 0.0
-            ratio = m0 / (math.pi * r_l[i] ** 2)
-            if not (cfg.ball_min_fraction <= ratio <= cfg.ball_max_fraction
-                    and roundness >= 0.35):
-                continue
-            cu, cv_ = centres[i]
-            if any(math.hypot(cu - rc[0], cv_ - rc[1]) < near_px * s_l[i] for rc in robot_c):
-                continue
-            score = min(ratio, 1 / ratio) * min(1.0, roundness / 0.7)
-            if self._last_ball is not None:  # (kept in full pixels: k may change)
-                fu, fv = _full((cu, cv_), k)
-                jump_cm = math.hypot(fu - self._last_ball[0], fv - self._last_ball[1]) / max(
-                    s_l[i] * k, 1e-9)
-                score = score / (1.0 + jump_cm / 50.0)
-            if score > best_score:
-                best, best_score = (cu, cv_), score
-        if best is None:
-            return None
-        self._last_ball = _full(best, k)
-        return BallObs(best, min(1.0, best_score))
+        best, score = kernels.best_ball(mo, centres, s, r_px, det.centre_px, self.layout.half,
+                                        self._last_ball, k, cfg.ball_min_fraction,
+                                        cfg.ball_max_fraction)
+        if best < 0:
+            return
+        self._last_ball = _full(centres[best], k)
+        det.ball_px = tuple(centres[best].tolist())
+        det.ball_confidence = min(1.0, score)

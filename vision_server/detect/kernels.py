@@ -22,7 +22,8 @@ import math
 import numpy as np
 from numba import njit
 
-_JIT = {"cache": True, "nogil": True}
+# numpy error model: a division by zero gives inf or NaN (handled) instead of raising
+_JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
 
 
 @njit(**_JIT)
@@ -118,71 +119,90 @@ def coarse(code, lut, seed_bit):
 
 
 @njit(**_JIT)
-def unmix(col, cls, nominal, bg, ball_id):
-    """Colour fractions (c1, c2, alpha) of each window's pixels; see `windows._unmix`.
+def fractions(src, corners, n, lut, seed_bit, nominal, bg, ball_id):
+    """The colour fractions (c1, c2, alpha) of n x n windows of a BGR image.
 
-    col (W, n, n, 3) uint8 BGR, cls (W, n, n) uint8 class ids (0 = unclassified), nominal
-    (K, 3) the configured colour of each class, bg the carpet's class, ball_id the last marker
-    class (classes 1..ball_id are the marker colours)."""
-    nw, n = cls.shape[0], cls.shape[1]
+    src the image, corners (W, 2) each window's top-left pixel (u, v); pixels beyond the
+    image are the carpet. lut the class of each BGR565 code (`ColorTable.lut`, seed_bit
+    cleared here), nominal (K, 3) the configured colour of each class, bg the carpet's class,
+    ball_id the last marker class (classes 1..ball_id are the marker colours).
+
+    Each pixel is a blend of two classes, found by projecting its colour onto the line between
+    the two classes' colours as measured on the window's pure pixels (a per-robot colour
+    model: lighting and compression shift colours away from the configured ones). Only pixels
+    next to a different class, with a marker colour among them, are unmixed; the rest are
+    pure."""
+    h, w_img = src.shape[0], src.shape[1]
+    nw = corners.shape[0]
     k = nominal.shape[0]
     p_n = n * n
     c1 = np.empty((nw, p_n), np.uint8)
     c2 = np.empty((nw, p_n), np.uint8)
     alpha = np.ones((nw, p_n), np.float32)
-    img = np.empty((n, n), np.uint8)
+    col = np.empty((n, n, 3), np.uint8)
+    img = np.empty((n + 2, n + 2), np.uint8)  # the classes, with a border of one pixel
     pure = np.empty((n, n), np.bool_)
     near = np.empty((n, n), np.bool_)  # a marker pixel or next to one
     mu = np.empty((k, 3))
     count = np.empty(k)
     nb = np.empty(4, np.int64)
+    carpet = np.empty(3, np.uint8)
+    for ch in range(3):
+        carpet[ch] = np.uint8(nominal[bg, ch])
+    clear = np.uint8(255 - seed_bit)
+    marker = np.zeros(256, np.bool_)
+    marker[1:ball_id + 1] = True
     for w in range(nw):
+        u0, v0 = corners[w, 0], corners[w, 1]
         for y in range(n):
             for x in range(n):
-                v = cls[w, y, x]
+                yy, xx = v0 + y, u0 + x
+                if 0 <= yy < h and 0 <= xx < w_img:
+                    b, g, r = src[yy, xx, 0], src[yy, xx, 1], src[yy, xx, 2]
+                else:  # a clipped copy of the edge would read as more of what touches it
+                    b, g, r = carpet[0], carpet[1], carpet[2]
+                col[y, x, 0], col[y, x, 1], col[y, x, 2] = b, g, r
+                v = lut[((np.int64(r) >> 3) << 11) | ((np.int64(g) >> 2) << 5)
+                        | (np.int64(b) >> 3)] & clear  # the BGR565 code
                 # Unclassified pixels are blends at a marker's edge: their other end is the
                 # window's background (the carpet), so they are counted as it.
-                img[y, x] = bg if v == 0 else v
+                img[y + 1, x + 1] = bg if v == 0 else v
+        # The border replicates the edge: a neighbour beyond the window is the pixel itself.
+        for x in range(1, n + 1):
+            img[0, x], img[n + 1, x] = img[1, x], img[n, x]
+        for y in range(n + 2):
+            img[y, 0], img[y, n + 1] = img[y, 1], img[y, n]
         mu[:] = 0.0
         count[:] = 0.0
         for y in range(n):
             for x in range(n):
-                v = img[y, x]
-                is_pure = True
-                is_near = 1 <= v <= ball_id
-                for dy, dx in ((-1, 0), (1, 0), (0, -1), (0, 1)):
-                    yy, xx = y + dy, x + dx
-                    if 0 <= yy < n and 0 <= xx < n:
-                        o = img[yy, xx]
-                        if o != v:
-                            is_pure = False
-                        if 1 <= o <= ball_id:
-                            is_near = True
+                v = img[y + 1, x + 1]
+                up, down, left, right = img[y, x + 1], img[y + 2, x + 1], img[y + 1, x], img[
+                    y + 1, x + 2]
+                is_pure = (up == v) & (down == v) & (left == v) & (right == v)
                 pure[y, x] = is_pure
-                near[y, x] = is_near
+                near[y, x] = (marker[v] | marker[up] | marker[down] | marker[left]
+                              | marker[right])
                 # Class means from every pure marker pixel and every fifth pure pixel of the
                 # rest (the background's mean hardly changes, and it is most of the window).
-                if is_pure and (1 <= v <= ball_id or (w * p_n + y * n + x) % 5 == 0):
+                if is_pure and (marker[v] or (w * p_n + y * n + x) % 5 == 0):
                     count[v] += 1.0
                     for ch in range(3):
-                        mu[v, ch] += col[w, y, x, ch]
+                        mu[v, ch] += col[y, x, ch]
         for c in range(k):
             for ch in range(3):
                 mu[c, ch] = mu[c, ch] / count[c] if count[c] > 0 else nominal[c, ch]
         for y in range(n):
             for x in range(n):
                 p = y * n + x
-                own = img[y, x]
+                own = img[y + 1, x + 1]
                 c1[w, p] = own
                 c2[w, p] = own
                 # Only blends with a marker colour matter (the carpet's speckle never does).
                 if pure[y, x] or not near[y, x]:
                     continue
-                # up, down, left, right; beyond the window, the pixel itself
-                nb[0] = img[y - 1, x] if y > 0 else own
-                nb[1] = img[y + 1, x] if y < n - 1 else own
-                nb[2] = img[y, x - 1] if x > 0 else own
-                nb[3] = img[y, x + 1] if x < n - 1 else own
+                nb[0], nb[1] = img[y, x + 1], img[y + 2, x + 1]  # up, down
+                nb[2], nb[3] = img[y + 1, x], img[y + 1, x + 2]  # left, right
                 lo, hi = 255, -1
                 for q in range(4):
                     if nb[q] != own:
@@ -206,7 +226,7 @@ def unmix(col, cls, nominal, bg, ball_id):
                         continue
                     dd, od, oo = 0.0, 0.0, 0.0
                     for ch in range(3):
-                        off = col[w, y, x, ch] - mu[fa, ch]
+                        off = col[y, x, ch] - mu[fa, ch]
                         d = mu[fa, ch] - mu[fb, ch]
                         dd += d * d
                         od += off * d
@@ -224,14 +244,31 @@ def unmix(col, cls, nominal, bg, ball_id):
 
 
 @njit(**_JIT)
+def _box(n, half, lo_u, hi_u, lo_v, hi_v):
+    """The window's pixels (x0, x1, y0, y1, ends excluded) whose offsets from its centre lie
+    within [lo_u, hi_u] x [lo_v, hi_v]: the loops below visit only those (a disk or a marker
+    is a fraction of its window). Empty where a bound is not finite."""
+    if not (np.isfinite(lo_u) and np.isfinite(hi_u) and np.isfinite(lo_v)
+            and np.isfinite(hi_v)):
+        return 0, 0, 0, 0
+    x0 = min(max(int(math.ceil(lo_u)) + half, 0), n)
+    x1 = min(max(int(math.floor(hi_u)) + half + 1, x0), n)
+    y0 = min(max(int(math.ceil(lo_v)) + half, 0), n)
+    y1 = min(max(int(math.floor(hi_v)) + half + 1, y0), n)
+    return x0, x1, y0, y1
+
+
+@njit(**_JIT)
 def _disk_centroid(wt, n, half, cu, cv, qu, qv, radius):
     """Weight and centroid of wt (P,) within radius of (qu, qv), all in absolute pixels."""
     m, su, sv = 0.0, 0.0, 0.0
     r2 = radius * radius
-    for y in range(n):
+    x0, x1, y0, y1 = _box(n, half, qu - cu - radius, qu - cu + radius, qv - cv - radius,
+                          qv - cv + radius)
+    for y in range(y0, y1):
         dv = y - half
         ev = cv + dv - qv
-        for x in range(n):
+        for x in range(x0, x1):
             du = x - half
             eu = cu + du - qu
             if eu * eu + ev * ev < r2:
@@ -317,10 +354,22 @@ def poses(c1, c2, alpha, half, centre, seeds, team_cls, s, mj, id_index, geo):
             dbu, dbv = bu * m00 + bv * m10, bu * m01 + bv * m11
             a_off = dau * (xu - cu) + dav * (xv - cv)
             b_off = dbu * (xu - cu) + dbv * (xv - cv)
+            # The masks' box: the offsets of the corners of their rectangle in (a, b).
+            det = dau * dbv - dav * dbu
+            lo_u = lo_v = np.inf
+            hi_u = hi_v = -np.inf
+            for ca in (min(ta_mid - ta_half, fa_mid - fa_half),
+                       max(ta_mid + ta_half, fa_mid + fa_half)):
+                for cb in (b_mid - b_half, b_mid + b_half):
+                    ea, eb = ca + a_off, cb + b_off
+                    ou, ov = (dbv * ea - dav * eb) / det, (dau * eb - dbu * ea) / det
+                    lo_u, hi_u = min(lo_u, ou), max(hi_u, ou)
+                    lo_v, hi_v = min(lo_v, ov), max(hi_v, ov)
+            x0, x1, y0, y1 = _box(n, half, lo_u, hi_u, lo_v, hi_v)
             ta = tsu = tsv = ia = isu = isv = 0.0
-            for y in range(n):
+            for y in range(y0, y1):
                 dv = y - half
-                for x in range(n):
+                for x in range(x0, x1):
                     du = x - half
                     p = y * n + x
                     b = dbu * du + dbv * dv - b_off
@@ -341,21 +390,20 @@ def poses(c1, c2, alpha, half, centre, seeds, team_cls, s, mj, id_index, geo):
             tu, tv = (cu + tsu / ta, cv + tsv / ta) if ta > 0 else (np.nan, np.nan)
             fu, fv = (cu + isu / ia, cv + isv / ia) if ia > 0 else (np.nan, np.nan)
         team_area[i], id_area[i] = ta, ia
-        # Votes: each ID colour's weight inside the left and the right square.
-        for p in range(p_n):
-            if front[p]:
+        # Votes: each ID colour's weight inside the left and the right square (the last
+        # pass's box holds them).
+        for y in range(y0, y1):
+            for x in range(x0, x1):
+                p = y * n + x
+                if not front[p]:
+                    continue
                 a_ = alpha[i, p]
                 j1, j2 = id_index[c1[i, p]], id_index[c2[i, p]]
-                if bb[p] > 0:
-                    if j1 >= 0:
-                        votes_l[i, j1] += a_
-                    if j2 >= 0:
-                        votes_l[i, j2] += 1.0 - a_
-                else:
-                    if j1 >= 0:
-                        votes_r[i, j1] += a_
-                    if j2 >= 0:
-                        votes_r[i, j2] += 1.0 - a_
+                votes = votes_l if bb[p] > 0 else votes_r
+                if j1 >= 0:
+                    votes[i, j1] += a_
+                if j2 >= 0:
+                    votes[i, j2] += 1.0 - a_
         kl, kr = np.argmax(votes_l[i]), np.argmax(votes_r[i])
         # Where the two squares differ in colour, the front point is the midpoint of each
         # colour's own centroid, not their joint centroid: a colour that compression or
@@ -363,9 +411,9 @@ def poses(c1, c2, alpha, half, centre, seeds, team_cls, s, mj, id_index, geo):
         # is taken in its own square and most of a pixel beyond the seam (a yellow-cyan seam
         # that blurs into light green is then not counted as the other one).
         ml = lsu = lsv = mr = rsu = rsv = 0.0
-        for y in range(n):
+        for y in range(y0, y1):
             dv = y - half
-            for x in range(n):
+            for x in range(x0, x1):
                 p = y * n + x
                 if not front[p]:
                     continue
@@ -449,13 +497,166 @@ def ball_moments(c1, c2, alpha, half, centre, pts, r_px, ball_id, line_id):
     return mo, out
 
 
+@njit(**_JIT)
+def grid_lookup(grid, jac_grid, px, sx, sy):
+    """(N,) values of grid and (N, 2, 2) of jac_grid at the cells nearest each point (px in
+    pixels; sx, sy cells per pixel)."""
+    n_pts = px.shape[0]
+    s = np.empty(n_pts)
+    jac = np.empty((n_pts, 2, 2))
+    for i in range(n_pts):
+        r = min(max(int(np.rint(px[i, 1] * sy)), 0), grid.shape[0] - 1)
+        c = min(max(int(np.rint(px[i, 0] * sx)), 0), grid.shape[1] - 1)
+        s[i] = grid[r, c]
+        jac[i] = jac_grid[r, c]
+    return s, jac
+
+
+@njit(**_JIT)
+def plan(kinds, blobs, s, ball_code, team_area_cm2, speck_fraction, ball_area_cm2, ball_lo,
+         ball_hi):
+    """What each coarse blob is: 0 nothing (a speck, or orange of the wrong size), -1 a ball
+    candidate, n > 0 a team blob holding n patches (n > 1: touching robots, to be split).
+
+    blobs (N, 3) pixel count, u, v in full pixels; s (N,) pixels per cm at each."""
+    out = np.zeros(kinds.shape[0], np.int64)
+    for i in range(kinds.shape[0]):
+        area, s2 = blobs[i, 0], s[i] * s[i]
+        if kinds[i] == ball_code:
+            ratio = area / max(ball_area_cm2 * s2, 1e-9)
+            if ball_lo < ratio < ball_hi:
+                out[i] = -1
+        else:
+            ratio = area / max(team_area_cm2 * s2, 1e-9)
+            if ratio >= speck_fraction:
+                out[i] = int(np.rint(ratio)) if ratio > 1.6 else 1
+    return out
+
+
+@njit(**_JIT)
+def judge(t, f, team_area, id_area, votes_l, votes_r, lever, s, geo, limits):
+    """Each pose's confidence, whether it is published, its id and its marker's centre.
+
+    The confidence is the least of: the purity of each square's vote, how near the lever is
+    to its length, and how near each patch's area is to its size (each as a ratio at most 1).
+    geo as for `poses`; limits the team patch's and the two ID squares' areas in cm^2, the
+    least and the most patch area (fractions of the expected), the least confidence."""
+    lever_cm, a_team = geo[0], geo[2]
+    team_cm2, id_cm2, lo, hi, min_conf = limits[0], limits[1], limits[2], limits[3], limits[4]
+    r_n = t.shape[0]
+    n_ids = votes_l.shape[1]
+    conf = np.zeros(r_n)
+    ok = np.zeros(r_n, np.bool_)
+    ids = np.zeros(r_n, np.int64)
+    centre = np.empty((r_n, 2))
+    for i in range(r_n):
+        kl, kr = np.argmax(votes_l[i]), np.argmax(votes_r[i])
+        ids[i] = kl * n_ids + kr
+        for d in range(2):
+            centre[i, d] = t[i, d] - (f[i, d] - t[i, d]) * (a_team / lever_cm)
+        sl, sr = votes_l[i].sum(), votes_r[i].sum()
+        s2 = s[i] * s[i]
+        team_ratio = team_area[i] / (team_cm2 * s2)
+        id_ratio = id_area[i] / (id_cm2 * s2)
+        if not (sl > 0 and sr > 0 and team_ratio > 0 and id_ratio > 0
+                and np.isfinite(lever[i])):
+            continue
+        c = min(votes_l[i, kl] / sl, votes_r[i, kr] / sr, 1 - abs(lever[i] / lever_cm - 1),
+                min(team_ratio, 1 / team_ratio), min(id_ratio, 1 / id_ratio))
+        conf[i] = c
+        ok[i] = (lo <= team_ratio <= hi and lo <= id_ratio <= hi and c >= min_conf
+                 and np.isfinite(c))
+    return conf, ok, ids, centre
+
+
+@njit(**_JIT)
+def select(ok, conf, centre, s, team_cls, ids, min_gap_cm):
+    """The poses to publish, of those ok: two tops cannot overlap (centres closer than
+    min_gap_cm mean that one pose was pulled onto a touching neighbour's patches, and the
+    less certain one goes), and a pattern seen twice is neither (which is real would be a
+    guess)."""
+    keep = ok.copy()
+    idx = np.flatnonzero(ok)
+    for a in range(idx.shape[0]):
+        for b in range(a + 1, idx.shape[0]):
+            i, j = idx[a], idx[b]
+            gap = math.hypot(centre[i, 0] - centre[j, 0], centre[i, 1] - centre[j, 1])
+            if gap / s[i] < min_gap_cm:
+                keep[i if conf[i] < conf[j] else j] = False
+    twice = np.zeros(keep.shape[0], np.bool_)
+    for i in range(keep.shape[0]):
+        for j in range(i + 1, keep.shape[0]):
+            if keep[i] and keep[j] and team_cls[i] == team_cls[j] and ids[i] == ids[j]:
+                twice[i] = twice[j] = True
+    return keep & ~twice
+
+
+@njit(**_JIT)
+def best_ball(mo, centres, s, r_px, robots, near_cm, last, k, lo, hi):
+    """The best ball candidate (its index, or -1) and its score: area near the ball's (lo..hi
+    of it) and round (a seam is long and thin), not on a robot's top (orange there is a
+    misread marker), and near the last ball (`last` in full pixels; NaN: none).
+
+    mo and centres from `ball_moments`; s pixels per cm and r_px the ball's radius at each;
+    robots (R, 2) the robots' centres; all in pixels reduced k times."""
+    best, best_score = -1, 0.0
+    for i in range(mo.shape[0]):
+        m0 = mo[i, 0]
+        if not m0 > 0:
+            continue
+        mu, mv = mo[i, 1] / m0, mo[i, 2] / m0
+        suu, svv = mo[i, 3] / m0 - mu * mu, mo[i, 4] / m0 - mv * mv
+        suv = mo[i, 5] / m0 - mu * mv
+        # roundness: the ratio of the second moments' eigenvalues
+        tr, det = suu + svv, suu * svv - suv * suv
+        disc = math.sqrt(max(tr * tr / 4 - det, 0.0))
+        roundness = (tr / 2 - disc) / (tr / 2 + disc) if tr > 0 else 0.0
+        ratio = m0 / (math.pi * r_px[i] ** 2)
+        if not (lo <= ratio <= hi and roundness >= 0.35):
+            continue
+        cu, cv = centres[i, 0], centres[i, 1]
+        on_robot = False
+        for j in range(robots.shape[0]):
+            if math.hypot(cu - robots[j, 0], cv - robots[j, 1]) < near_cm * s[i]:
+                on_robot = True
+        if on_robot:
+            continue
+        score = min(ratio, 1 / ratio) * min(1.0, roundness / 0.7)
+        if np.isfinite(last[0]):  # (kept in full pixels: k may change)
+            fu, fv = cu * k + (k - 1) / 2, cv * k + (k - 1) / 2
+            jump_cm = math.hypot(fu - last[0], fv - last[1]) / max(s[i] * k, 1e-9)
+            score = score / (1.0 + jump_cm / 50.0)
+        if score > best_score:
+            best, best_score = i, score
+    return best, best_score
+
+
+KERNELS = ("coarse", "fractions", "poses", "judge", "select", "ball_moments", "best_ball",
+           "plan", "grid_lookup")
+_warm = False
+
+
 def warm_up() -> None:
-    """Compile (or load from the disk cache) every kernel on a tiny input."""
-    coarse(np.zeros((2, 4), np.uint16)[:, ::2], np.zeros(65536, np.uint8), 0x80)  # (a view)
-    col = np.zeros((1, 3, 3, 3), np.uint8)
-    cls = np.ones((1, 3, 3), np.uint8)
-    c1, c2, alpha = unmix(col, cls, np.zeros((9, 3)), np.uint8(7), np.uint8(6))
-    centre = np.ones((1, 2))
-    poses(c1, c2, alpha, 1, centre, centre, np.ones(1, np.int64), np.ones(1),
-          np.eye(2)[None].copy(), np.full(256, -1, np.int64), np.ones(10))
-    ball_moments(c1, c2, alpha, 1, centre, centre, np.ones(1), 6, 8)
+    """Compile (or load from the disk cache) every kernel for the argument types the detector
+    passes, on tiny inputs: at start-up, so that no frame waits for it (a test checks that a
+    detection compiles nothing more)."""
+    global _warm
+    if _warm:
+        return
+    f8, i8, u1 = np.float64, np.int64, np.uint8
+    lut = np.zeros(65536, u1)
+    coarse(np.zeros((2, 4, 1), np.uint16)[:, ::2, 0], lut, 0x80)  # a strided view
+    c1, c2, alpha = fractions(np.zeros((4, 4, 3), u1), np.zeros((1, 2), i8), 3, lut, 0x80,
+                              np.zeros((9, 3)), 7, 6)
+    one, pt, geo = np.ones(1), np.ones((1, 2)), np.ones(10)
+    id_index = np.full(256, -1, i8)
+    id_index[3] = 0
+    t, f, ta, ia, vl, vr, lever = poses(c1, c2, alpha, 1, pt, pt, np.ones(1, i8), one,
+                                        np.eye(2)[None].copy(), id_index, geo)
+    conf, ok, ids, centre = judge(t, f, ta, ia, vl, vr, lever, one, geo, np.ones(5))
+    select(ok, conf, centre, one, np.ones(1, i8), ids, 1.0)
+    mo, cen = ball_moments(c1, c2, alpha, 1, pt, pt, one, 6, 8)
+    best_ball(mo, cen, one, one, np.zeros((0, 2)), 1.0, np.full(2, np.nan), 1, 0.5, 1.5)
+    plan(np.ones(1, u1), np.ones((1, 3)), one, 0x86, 1.0, 0.5, 1.0, 0.1, 2.0)
+    grid_lookup(np.ones((2, 2)), np.ones((2, 2, 2, 2), f8), pt, 1.0, 1.0)
+    _warm = True

@@ -23,13 +23,24 @@ class Windows:
 
     def __init__(self, bgr: np.ndarray, centres: np.ndarray, half: int, colors: ColorTable,
                  k: int = 1):
-        h, w = bgr.shape[:2]
         n = 2 * half + 1
-        nk = n * k
         self.n, self.half = n, half
         self.centre = np.rint(centres)  # (W, 2) pixels (reduced)
         cu, cv = (self.centre.T.astype(int) - half) * k  # full-resolution top-left corners
-        nw = len(cu)
+        if k == 1:
+            src, corners = bgr, np.stack([cu, cv], 1)
+        else:
+            src, corners = self._reduced(bgr, cu, cv, n, k, colors)
+        self.c1, self.c2, self.alpha = kernels.fractions(
+            src, corners, n, colors.lut, SEED_BIT, colors.nominal_bgr, colors.background_id,
+            colors.ball_id)
+
+    @staticmethod
+    def _reduced(bgr, cu, cv, n, k, colors):
+        """The windows reduced k times, stacked one below the other as one image, and their
+        corners in it."""
+        h, w = bgr.shape[:2]
+        nw, nk = len(cu), n * k
         col = np.empty((nw, nk, nk, 3), np.uint8)
         border = []
         for i, (u, v) in enumerate(zip(cu.tolist(), cv.tolist(), strict=True)):
@@ -43,22 +54,16 @@ class Windows:
             vv = cv[b, None, None] + off[None, :, None]
             uu = cu[b, None, None] + off[None, None, :]
             part = bgr[np.clip(vv, 0, h - 1), np.clip(uu, 0, w - 1)]
-            # Pixels beyond the image are the configured carpet: a clipped copy of the edge
-            # would read as more of whatever marker touches it.
+            # Pixels beyond the image are the configured carpet, as in `kernels.fractions`.
             part[(vv < 0) | (vv >= h) | (uu < 0) | (uu >= w)] = colors.nominal_bgr[
                 colors.background_id]
             col[b] = part
-        if k > 1:
-            # The windows are stacked in rows of nk, a multiple of k: no block spans two.
-            col = cv2.resize(col.reshape(nw * nk, nk, 3), (n, nw * n),
-                             interpolation=cv2.INTER_AREA).reshape(nw, n, n, 3)
-        cls = (colors.classify(col.reshape(nw * n, n, 3)) & ~np.uint8(SEED_BIT)).reshape(
-            nw, n, n)
-        # Each pixel as a blend of two classes, by projecting its colour onto the line between
-        # the two classes' colours as measured on the window's pure pixels (a per-robot colour
-        # model: lighting and compression shift colours away from the configured ones).
-        self.c1, self.c2, self.alpha = kernels.unmix(col, cls, colors.nominal_bgr,
-                                                     colors.background_id, colors.ball_id)
+        # The windows are stacked in rows of nk, a multiple of k: no block spans two.
+        stack = cv2.resize(col.reshape(nw * nk, nk, 3), (n, nw * n),
+                           interpolation=cv2.INTER_AREA)
+        corners = np.zeros((nw, 2), np.int64)
+        corners[:, 1] = np.arange(nw) * n
+        return stack, corners
 
     def rows(self, sl: slice) -> Windows:
         """The same windows restricted to rows `sl` (views, no copies)."""
