@@ -407,7 +407,7 @@ class OnnxMapper(PlaneMapping):
         except (ValueError, TypeError):
             poly = np.zeros((0, 2))
         self.valid_px = poly if len(poly) >= 3 else None
-        self._valid_mask = None
+        self.valid_mask: np.ndarray | None = None  # (h, w) bool, where valid_px is known
         w, h = self.image_size if len(self.image_size) == 2 else (0, 0)
         if self.valid_px is not None and w > 0 and h > 0:
             # A pixel lookup table of the valid region: a frame's few dozen points are then
@@ -416,7 +416,7 @@ class OnnxMapper(PlaneMapping):
 
             mask = np.zeros((int(h), int(w)), np.uint8)
             cv2.fillPoly(mask, [np.round(self.valid_px).astype(np.int32)], 1)
-            self._valid_mask = mask.astype(bool)
+            self.valid_mask = mask.astype(bool)
         # One run on a probe point: a file that loads but cannot run is not a model.
         probe = self.map_plane(np.array([[1.0, 1.0]]))
         if probe.shape != (1, 2):
@@ -427,13 +427,13 @@ class OnnxMapper(PlaneMapping):
         px = np.asarray(px, float).reshape(-1, 2)
         if self.valid_px is None:
             return np.ones(len(px), bool)
-        if self._valid_mask is not None:
-            h, w = self._valid_mask.shape
+        if self.valid_mask is not None:
+            h, w = self.valid_mask.shape
             u = np.rint(px[:, 0]).astype(int)
             v = np.rint(px[:, 1]).astype(int)
             inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
             out = np.zeros(len(px), bool)
-            out[inside] = self._valid_mask[v[inside], u[inside]]
+            out[inside] = self.valid_mask[v[inside], u[inside]]
             return out
         from calib.mappers import inside_polygon
 

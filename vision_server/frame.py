@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -34,8 +35,7 @@ class Frame:
         return self.bgr.shape[1], self.bgr.shape[0]
 
 
-@dataclass(frozen=True)
-class Robot:
+class Robot(NamedTuple):  # (a tuple: a frame's dozen are made in a third of the time)
     team: str
     id: int
     x_cm: float | None  # None when there is no calibration (pixels only)
@@ -46,8 +46,7 @@ class Robot:
     confidence: float
 
 
-@dataclass(frozen=True)
-class Ball:
+class Ball(NamedTuple):
     x_cm: float | None
     y_cm: float | None
     px: float

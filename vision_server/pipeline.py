@@ -102,6 +102,9 @@ class Pipeline:
         self.mask = field_polygon(cfg)
         self._mask_box = ((self.mask.min(axis=0), self.mask.max(axis=0))
                           if len(self.mask) == 4 and _axis_aligned(self.mask) else None)
+        # (for any other mask the kernel's box test is of the whole plane)
+        self._box = self._mask_box or (np.full(2, -np.inf), np.full(2, np.inf))
+        self._no_mask = np.zeros((0, 0), bool)
         self.robot_z_cm = cfg.markers.robot_height_cm
         self.ball_z_cm = cfg.markers.ball_diameter_cm / 2
         self._image_size = None
@@ -169,14 +172,16 @@ class Pipeline:
         z[3 * n:] = self.ball_z_cm
         # All of a frame's points in one run of the model, then down from their heights.
         field = self.mapper(px, z)
-        valid = self.mapper.valid(px) if hasattr(self.mapper, "valid") else np.ones(len(px),
-                                                                                    bool)
-        inside = (points_in_polygon(self.mask, field, self._mask_box) & valid
-                  & np.isfinite(field).all(axis=1))
+        valid_mask = getattr(self.mapper, "valid_mask", None)
+        inside, theta = kernels.place(px, field, self._no_mask if valid_mask is None
+                                      else valid_mask, *self._box, n)
+        if valid_mask is None and hasattr(self.mapper, "valid"):
+            inside &= self.mapper.valid(px)
+        if self._mask_box is None:
+            inside &= points_in_polygon(self.mask, field)
         # Plain floats from here on (numpy scalars cost more than the arithmetic).
-        rear, front = field[n:2 * n], field[2 * n:3 * n]
-        theta = np.arctan2(front[:, 1] - rear[:, 1], front[:, 0] - rear[:, 0]).tolist()
-        centre, ok, pix = field[:n].tolist(), inside.tolist(), det.centre_px.tolist()
+        theta, ok = theta.tolist(), inside.tolist()
+        centre, pix = field[:n].tolist(), det.centre_px.tolist()
         teams = self.layout.team_colors
         robots = []
         for i, (t, rid, q) in enumerate(zip(det.team.tolist(), det.id.tolist(),

@@ -4,11 +4,25 @@ reduced windows against windows of the reduced image."""
 import numpy as np
 
 from vision_server.config import Config
-from vision_server.detect.colors import ColorTable
-from vision_server.detect.windows import Windows
+from vision_server.detect import kernels, windows
+from vision_server.detect.colors import SEED_BIT, ColorTable
 from vision_server.markers import MarkerLayout
 
 COLORS = ColorTable.build(Config().colors, MarkerLayout.from_config(Config().markers))
+
+
+class Windows:
+    """The fine stage's windows, as `kernels.fine` reads them: c1, c2, alpha (W, P)."""
+
+    def __init__(self, img, centres, half, colors, k=1):
+        src, corners = windows.source(img, centres, half, k, colors)
+        self.n, self.centre = 2 * half + 1, np.rint(centres)
+        self.c1, self.c2, self.alpha = kernels.fractions(
+            src, corners, self.n, colors.lut, SEED_BIT, colors.nominal_bgr,
+            colors.background_id, colors.ball_id)
+
+    def weight(self, k):
+        return self.alpha * (self.c1 == k) + (1 - self.alpha) * (self.c2 == k)
 
 
 def _frame(seed=0, h=60, w=80):

@@ -25,9 +25,8 @@ import cv2
 import numpy as np
 
 from vision_server.config import DetectConfig
-from vision_server.detect import kernels
+from vision_server.detect import kernels, windows
 from vision_server.detect.colors import SEED_BIT, ColorTable
-from vision_server.detect.windows import Windows
 from vision_server.markers import MarkerLayout
 
 GROW_ACROSS_PX = 0.8
@@ -151,6 +150,12 @@ class Detector:
         self._limits = np.array([self._team_area_cm2, self._id_area_cm2, cfg.min_patch_fraction,
                                  cfg.max_patch_fraction, cfg.min_confidence], float)
         self._ball_area_cm2 = math.pi * self.ball_r_cm ** 2
+        self._ball_par = np.array([lay.half, cfg.ball_min_fraction, cfg.ball_max_fraction])
+        self._no_seed_bit = ~np.uint8(SEED_BIT)
+
+    def _class_ids(self) -> np.ndarray:
+        c = self.colors  # (swapped for a rebuilt table when the light changes)
+        return np.array([c.background_id, c.ball_id, c.line_id])
 
     # --- scale ---------------------------------------------------------------------------
 
@@ -212,7 +217,7 @@ class Detector:
         r, nb = len(seed_idx), len(ball_idx)
         if not r and not nb:
             return Detections.none()
-        # From here on in the fine stage's pixels (reduced `red` times; see `Windows`).
+        # From here on in the fine stage's pixels (reduced `red` times; see `windows`).
         seeds_s = s[seed_idx] / red
         centres = _reduced(np.concatenate([seeds_px, blobs[ball_idx, 1:]]), red)
         ball_s = s[ball_idx] / red
@@ -225,19 +230,44 @@ class Detector:
                                                          + lay.half * math.sqrt(2)) + 1.5))
         if nb:
             half = max(half, int(math.ceil(float(ball_r.max()) * 1.6 + 2)))
-        win = Windows(bgr, centres, half, self.colors, red)
-        det = Detections.none()
-        det.candidates = r + nb
-        if r:
-            self._robots(det, centres[:r], (kinds[seed_idx] & ~np.uint8(SEED_BIT)).astype(np.int64),
-                         seeds_s, jac[seed_idx] * red, win.rows(slice(0, r)), alts)
-        if nb:
-            self._ball(det, centres[r:], ball_s, ball_r, win.rows(slice(r, None)), red)
-        if red > 1:
-            for name in ("rear_px", "front_px", "centre_px"):
-                setattr(det, name, _full(getattr(det, name), red))
-            if det.ball_px is not None:
-                det.ball_px = tuple(_full(np.array(det.ball_px), red).tolist())
+        src, corners = windows.source(bgr, centres, half, red, self.colors)
+        if alts is None:
+            alt_blob = alt_way = np.full(r, -1)
+        else:
+            alt_blob = np.array([a[0] if a else -1 for a in alts], int)
+            alt_way = np.array([a[1] if a else -1 for a in alts], int)
+        # The fine stage (`kernels.fine`), per robot:
+        # 0. the team patch's core around the seed, then the ID colour around that, pulled
+        #    towards its densest part (mean shift): a touching neighbour's ID squares are in
+        #    the first ring too, but they lose the second;
+        # 1, 2. oriented masks of the team patch and the front squares in the current pose,
+        #    laid out in cm through the local map, reaching most of a pixel beyond the patch
+        #    edges for the partial pixels (they keep touching robots apart); the second pass
+        #    starts from the first's pose. (Ending them at the edges across the robot, where
+        #    a touching neighbour's patch lies, was tried: it costs isolated robots more than
+        #    it gives touching ones.)
+        # 3. each ID colour's vote inside the left and the right square, and the front point
+        #    as the midpoint of each square's own colour's centroid;
+        # 4. the confidence, the best way to split a merged blob, no two overlapping tops
+        #    and no pattern twice.
+        # The ball: the orange within the ball's radius (and its edge pixel) of the orange's
+        # centroid, and the white well inside it (a highlight is white, the line colour, and
+        # leaving it out would pull the centre away from it by up to half a centimetre; a
+        # field line is white too, but it only reaches that far in where the ball hides it),
+        # then the best candidate by size, roundness and continuity with the last ball.
+        keep, t, f, centre, conf, ids, dropped, best, score, ball = kernels.fine(
+            src, corners, centres, r, 2 * half + 1, self.colors.lut, SEED_BIT,
+            self.colors.nominal_bgr, self._class_ids(), (kinds[seed_idx] & self._no_seed_bit
+                                                       ).astype(np.int64),
+            seeds_s, jac[seed_idx] * red, self._id_index, self._geo, self._limits, alt_blob,
+            alt_way, 0.75 * lay.size_cm, ball_s, ball_r, self._ball_par, self._last_ball, red)
+        team = (kinds[seed_idx[keep]] & self._no_seed_bit).astype(int) - 1
+        det = Detections(team, ids, _full(t, red), _full(f, red), _full(centre, red), conf,
+                         candidates=r + nb, dropped=dropped)
+        if best >= 0:
+            self._last_ball = _full(ball, red)
+            det.ball_px = tuple(self._last_ball.tolist())
+            det.ball_confidence = min(1.0, score)
         return det
 
     def _split_blobs(self, cls, kinds, blobs, role, seed_idx, step):
@@ -288,79 +318,3 @@ class Detector:
         crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 0.1)
         _, _, cen = cv2.kmeans(pts, n, None, crit, 3, cv2.KMEANS_PP_CENTERS)
         return [[tuple(c) for c in cen]]
-
-    def _robots(self, det: Detections, seeds: np.ndarray, seed_cls: np.ndarray, s: np.ndarray,
-                cm_per_px: np.ndarray, win: Windows, alts: list | None) -> None:
-        """The robots of team seeds into det; s is pixels per cm and cm_per_px the (R, 2, 2)
-        local map from pixel offsets to field cm at each seed (both in the windows' pixels).
-        """
-        # The steps, per robot (in `kernels.poses`):
-        # 0. the team patch's core around the seed, then the ID colour around that, pulled
-        #    towards its densest part (mean shift): a touching neighbour's ID squares are in
-        #    the first ring too, but they lose the second;
-        # 1, 2. oriented masks of the team patch and the front squares in the current pose,
-        #    laid out in cm through the local map, reaching most of a pixel beyond the patch
-        #    edges for the partial pixels (they keep touching robots apart); the second pass
-        #    starts from the first's pose. (Ending them at the edges across the robot, where
-        #    a touching neighbour's patch lies, was tried: it costs isolated robots more than
-        #    it gives touching ones.)
-        # 3. each ID colour's vote inside the left and the right square, and the front point
-        #    as the midpoint of each square's own colour's centroid.
-        t, f, team_area, id_area, votes_l, votes_r, lever_cm = kernels.poses(
-            win.c1, win.c2, win.alpha, win.half, win.centre, seeds, seed_cls, s, cm_per_px,
-            self._id_index, self._geo)
-        conf, ok, ids, centre = kernels.judge(t, f, team_area, id_area, votes_l, votes_r,
-                                              lever_cm, s, self._geo, self._limits)
-        n_alt_seeds = self._best_splits(alts, ok, conf) if alts else 0
-        keep = kernels.select(ok, conf, centre, s, seed_cls, ids, 0.75 * self.layout.size_cm)
-        idx = np.flatnonzero(keep)
-        det.team = seed_cls[idx] - 1
-        det.id = ids[idx]
-        det.rear_px, det.front_px, det.centre_px = t[idx], f[idx], centre[idx]
-        det.confidence = conf[idx]
-        det.dropped = len(seeds) - n_alt_seeds - len(idx)
-
-    @staticmethod
-    def _best_splits(alts: list, ok: np.ndarray, conf: np.ndarray) -> int:
-        """Of the ways a merged blob was split, keep the one whose patterns read best: the
-        others' seeds are no longer ok. Returns how many seeds that set aside."""
-        groups: dict[int, dict[int, list[int]]] = {}
-        for i, ga in enumerate(alts):
-            if ga is not None:
-                groups.setdefault(ga[0], {}).setdefault(ga[1], []).append(i)
-        n_alt_seeds = 0
-        for ways in groups.values():
-            if len(ways) < 2:
-                continue
-
-            def score(members):
-                return float(np.mean(np.where(ok[members], conf[members], -1.0)))
-            best = max(ways, key=lambda a: score(ways[a]))
-            for a, members in ways.items():
-                if a != best:
-                    ok[members] = False
-                    n_alt_seeds += len(members)
-        return n_alt_seeds
-
-    # --- ball ----------------------------------------------------------------------------
-
-    def _ball(self, det: Detections, pts: np.ndarray, s: np.ndarray, r_px: np.ndarray,
-              win: Windows, k: int) -> None:
-        """The best of the ball candidates (centres pts, s pixels per cm, radius r_px, all in
-        pixels reduced k times) into det."""
-        # The centre: the orange within the ball's radius (and its edge pixel) of the orange's
-        # centroid, and the white well inside it. A highlight on the ball is white (the line
-        # colour), and leaving it out would pull the centre away from it by up to half a
-        # centimetre; a field line is white too, but it only reaches that far in where the
-        # ball hides it.
-        mo, centres = kernels.ball_moments(win.c1, win.c2, win.alpha, win.half, win.centre, pts,
-                                           r_px, self.colors.ball_id, self.colors.line_id)
-        cfg = self.cfg
-        best, score = kernels.best_ball(mo, centres, s, r_px, det.centre_px, self.layout.half,
-                                        self._last_ball, k, cfg.ball_min_fraction,
-                                        cfg.ball_max_fraction)
-        if best < 0:
-            return
-        self._last_ball = _full(centres[best], k)
-        det.ball_px = tuple(centres[best].tolist())
-        det.ball_confidence = min(1.0, score)

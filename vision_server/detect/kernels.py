@@ -136,9 +136,17 @@ def fractions(src, corners, n, lut, seed_bit, nominal, bg, ball_id):
     nw = corners.shape[0]
     k = nominal.shape[0]
     p_n = n * n
-    c1 = np.empty((nw, p_n), np.uint8)
-    c2 = np.empty((nw, p_n), np.uint8)
+    c1 = np.full((nw, p_n), bg, np.uint8)
+    c2 = np.full((nw, p_n), bg, np.uint8)
     alpha = np.ones((nw, p_n), np.float32)
+    # Only the window's inscribed disk is read (the callers size windows so that what they
+    # look for lies within it): the corners are carpet. Row y's pixels x0[y] .. x1[y] - 1.
+    half = n // 2
+    x0 = np.empty(n, np.int64)
+    x1 = np.empty(n, np.int64)
+    for y in range(n):
+        span = int(math.sqrt(max((half + 0.5) ** 2 - (y - half) ** 2, 0.0)))
+        x0[y], x1[y] = half - span, half + span + 1
     col = np.empty((n, n, 3), np.uint8)
     img = np.empty((n + 2, n + 2), np.uint8)  # the classes, with a border of one pixel
     pure = np.empty((n, n), np.bool_)
@@ -146,6 +154,7 @@ def fractions(src, corners, n, lut, seed_bit, nominal, bg, ball_id):
     mu = np.empty((k, 3))
     count = np.empty(k)
     nb = np.empty(4, np.int64)
+    seen = np.empty(3, np.int64)  # the pairs fitted for this pixel
     carpet = np.empty(3, np.uint8)
     for ch in range(3):
         carpet[ch] = np.uint8(nominal[bg, ch])
@@ -156,6 +165,9 @@ def fractions(src, corners, n, lut, seed_bit, nominal, bg, ball_id):
         u0, v0 = corners[w, 0], corners[w, 1]
         for y in range(n):
             for x in range(n):
+                if x < x0[y] or x >= x1[y]:
+                    img[y + 1, x + 1] = bg
+                    continue
                 yy, xx = v0 + y, u0 + x
                 if 0 <= yy < h and 0 <= xx < w_img:
                     b, g, r = src[yy, xx, 0], src[yy, xx, 1], src[yy, xx, 2]
@@ -175,7 +187,7 @@ def fractions(src, corners, n, lut, seed_bit, nominal, bg, ball_id):
         mu[:] = 0.0
         count[:] = 0.0
         for y in range(n):
-            for x in range(n):
+            for x in range(x0[y], x1[y]):
                 v = img[y + 1, x + 1]
                 up, down, left, right = img[y, x + 1], img[y + 2, x + 1], img[y + 1, x], img[
                     y + 1, x + 2]
@@ -193,7 +205,7 @@ def fractions(src, corners, n, lut, seed_bit, nominal, bg, ball_id):
             for ch in range(3):
                 mu[c, ch] = mu[c, ch] / count[c] if count[c] > 0 else nominal[c, ch]
         for y in range(n):
-            for x in range(n):
+            for x in range(x0[y], x1[y]):
                 p = y * n + x
                 own = img[y + 1, x + 1]
                 c1[w, p] = own
@@ -213,6 +225,7 @@ def fractions(src, corners, n, lut, seed_bit, nominal, bg, ball_id):
                 # line between the two classes' colours passes closest to the pixel's colour
                 # wins; its position along the line is the share.
                 best, best_a, best_1, best_2 = np.inf, 1.0, own, own
+                seen[:] = -1
                 for q in range(4):
                     if q == 0:
                         fa, fb = own, lo
@@ -224,6 +237,12 @@ def fractions(src, corners, n, lut, seed_bit, nominal, bg, ball_id):
                         fa, fb = nb[2], nb[3]
                     if fa == fb:
                         continue
+                    # A pair already fitted (in either order: the same line) is not fitted
+                    # again; at a straight edge all four are the same pair.
+                    key = min(fa, fb) * 256 + max(fa, fb)
+                    if key == seen[0] or key == seen[1] or key == seen[2]:
+                        continue
+                    seen[min(q, 2)] = key
                     dd, od, oo = 0.0, 0.0, 0.0
                     for ch in range(3):
                         off = col[y, x, ch] - mu[fa, ch]
@@ -631,32 +650,124 @@ def best_ball(mo, centres, s, r_px, robots, near_cm, last, k, lo, hi):
     return best, best_score
 
 
-KERNELS = ("coarse", "fractions", "poses", "judge", "select", "ball_moments", "best_ball",
-           "plan", "grid_lookup")
+@njit(**_JIT)
+def best_splits(ok, conf, alt_blob, alt_way):
+    """Of the ways a merged blob was split (seed i came from blob alt_blob[i], -1: none,
+    split the way alt_way[i]), keep the one whose patterns read best (mean confidence, -1 for
+    a pattern not ok; the first way on a tie): the other ways' seeds are no longer ok.
+    Returns how many seeds that set aside."""
+    set_aside = 0
+    for blob in np.unique(alt_blob):
+        if blob < 0:
+            continue
+        members = np.flatnonzero(alt_blob == blob)
+        ways = np.unique(alt_way[members])
+        if ways.shape[0] < 2:
+            continue
+        best, best_score = -1, -np.inf
+        for way in ways:
+            total, count = 0.0, 0
+            for i in members:
+                if alt_way[i] == way:
+                    total += conf[i] if ok[i] else -1.0
+                    count += 1
+            if total / count > best_score:
+                best, best_score = way, total / count
+        for i in members:
+            if alt_way[i] != best:
+                ok[i] = False
+                set_aside += 1
+    return set_aside
+
+
+@njit(**_JIT)
+def fine(src, corners, pts, r, n, lut, seed_bit, nominal, class_ids, seed_cls, s, mj,
+         id_index, geo, limits, alt_blob, alt_way, min_gap_cm, ball_s, ball_r, ball_par,
+         last_ball, k):
+    """The fine stage in one call: the windows' colour fractions, then the robots' poses from
+    the first r windows (seeds pts[:r]) and the ball from the others (candidates pts[r:]).
+
+    src and corners as for `fractions`, in pixels reduced k times like everything here;
+    class_ids the carpet's, the ball's and the lines' classes; seed_cls .. limits as for
+    `poses` and `judge`; alt_blob and alt_way as for `best_splits`; min_gap_cm as for
+    `select`; ball_s and ball_r the ball candidates' pixels per cm and radius; ball_par the
+    distance from a robot's centre inside which orange is not the ball (cm) and the ball's
+    least and most area (fractions of its own); last_ball in full pixels (NaN: none).
+
+    Returns the published robots' rows (indices into the seeds), their team patch centroid,
+    front point, marker centre, confidence and id; how many patterns were dropped; and the
+    ball's candidate index (-1: none), score and centre."""
+    bg, ball_id, line_id = class_ids[0], class_ids[1], class_ids[2]
+    c1, c2, alpha = fractions(src, corners, n, lut, seed_bit, nominal, bg, ball_id)
+    half = n // 2
+    centre = np.rint(pts)  # each window's centre pixel
+    t, f, ta, ia, vl, vr, lever = poses(c1[:r], c2[:r], alpha[:r], half, centre[:r], pts[:r],
+                                        seed_cls, s, mj, id_index, geo)
+    conf, ok, ids, mid = judge(t, f, ta, ia, vl, vr, lever, s, geo, limits)
+    set_aside = best_splits(ok, conf, alt_blob, alt_way)
+    keep = np.flatnonzero(select(ok, conf, mid, s, seed_cls, ids, min_gap_cm))
+    dropped = r - set_aside - keep.shape[0]
+    best, score = -1, 0.0
+    ball = np.full(2, np.nan)
+    if pts.shape[0] > r:
+        mo, cen = ball_moments(c1[r:], c2[r:], alpha[r:], half, centre[r:], pts[r:], ball_r,
+                               ball_id, line_id)
+        best, score = best_ball(mo, cen, ball_s, ball_r, mid[keep], ball_par[0], last_ball, k,
+                                ball_par[1], ball_par[2])
+        if best >= 0:
+            ball[0], ball[1] = cen[best, 0], cen[best, 1]
+    return (keep, t[keep], f[keep], mid[keep], conf[keep], ids[keep], dropped, best, score,
+            ball)
+
+
+@njit(**_JIT)
+def place(px, field, valid_mask, lo, hi, n):
+    """Which of a frame's mapped points count, and the robots' headings.
+
+    px (N, 2) pixels and field (N, 2) their field cm: the robots' centres, rear and front
+    points (n each), then the ball's. A point counts if it is finite, inside the field's box
+    [lo, hi] and at a pixel of valid_mask (the model's fitted region; (0, 0): everywhere).
+    Returns inside (N,) and theta (n,) in rad, from the rear to the front point."""
+    inside = np.empty(px.shape[0], np.bool_)
+    mh, mw = valid_mask.shape
+    for i in range(px.shape[0]):
+        x, y = field[i, 0], field[i, 1]
+        ok = np.isfinite(x) and np.isfinite(y) and lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1]
+        if ok and mh > 0:
+            u, v = int(np.rint(px[i, 0])), int(np.rint(px[i, 1]))
+            ok = 0 <= u < mw and 0 <= v < mh and valid_mask[v, u]
+        inside[i] = ok
+    theta = np.empty(n)
+    for i in range(n):
+        theta[i] = math.atan2(field[2 * n + i, 1] - field[n + i, 1],
+                              field[2 * n + i, 0] - field[n + i, 0])
+    return inside, theta
+
+
+KERNELS = ("coarse", "plan", "grid_lookup", "fine", "place")
 _warm = False
 
 
 def warm_up() -> None:
-    """Compile (or load from the disk cache) every kernel for the argument types the detector
-    passes, on tiny inputs: at start-up, so that no frame waits for it (a test checks that a
-    detection compiles nothing more)."""
+    """Compile (or load from the disk cache) every kernel the detector calls, for the argument
+    types it passes, on tiny inputs: at start-up, so that no frame waits for it (a test checks
+    that a detection compiles nothing more)."""
     global _warm
     if _warm:
         return
-    f8, i8, u1 = np.float64, np.int64, np.uint8
+    i8, u1 = np.int64, np.uint8
     lut = np.zeros(65536, u1)
     coarse(np.zeros((2, 4, 1), np.uint16)[:, ::2, 0], lut, 0x80)  # a strided view
-    c1, c2, alpha = fractions(np.zeros((4, 4, 3), u1), np.zeros((1, 2), i8), 3, lut, 0x80,
-                              np.zeros((9, 3)), 7, 6)
-    one, pt, geo = np.ones(1), np.ones((1, 2)), np.ones(10)
+    one, pt = np.ones(1), np.ones((1, 2))
+    plan(np.ones(1, u1), np.ones((1, 3)), one, 0x86, 1.0, 0.5, 1.0, 0.1, 2.0)
+    grid_lookup(np.ones((2, 2)), np.ones((2, 2, 2, 2)), pt, 1.0, 1.0)
     id_index = np.full(256, -1, i8)
     id_index[3] = 0
-    t, f, ta, ia, vl, vr, lever = poses(c1, c2, alpha, 1, pt, pt, np.ones(1, i8), one,
-                                        np.eye(2)[None].copy(), id_index, geo)
-    conf, ok, ids, centre = judge(t, f, ta, ia, vl, vr, lever, one, geo, np.ones(5))
-    select(ok, conf, centre, one, np.ones(1, i8), ids, 1.0)
-    mo, cen = ball_moments(c1, c2, alpha, 1, pt, pt, one, 6, 8)
-    best_ball(mo, cen, one, one, np.zeros((0, 2)), 1.0, np.full(2, np.nan), 1, 0.5, 1.5)
-    plan(np.ones(1, u1), np.ones((1, 3)), one, 0x86, 1.0, 0.5, 1.0, 0.1, 2.0)
-    grid_lookup(np.ones((2, 2)), np.ones((2, 2, 2, 2), f8), pt, 1.0, 1.0)
+    none = np.full(1, -1)
+    fine(np.zeros((4, 4, 3), u1), np.zeros((2, 2), i8), np.ones((2, 2)), 1, 3, lut, 0x80,
+         np.zeros((9, 3)), np.array([7, 6, 8]), np.ones(1, i8), one, np.eye(2)[None].copy(),
+         id_index, np.ones(10), np.ones(5), none, none, 1.0, one, one, np.ones(3),
+         np.full(2, np.nan), 1)
+    box = np.ones(2)
+    place(pt, pt, np.ones((1, 1), np.bool_), box, box, 0)
     _warm = True
