@@ -38,11 +38,6 @@ def _full(px: np.ndarray, k: int) -> np.ndarray:
     return px * k + (k - 1) / 2
 
 
-def _reduced(px: np.ndarray, k: int) -> np.ndarray:
-    """Points in full pixels, in pixels reduced k times (the inverse of `_full`)."""
-    return (px - (k - 1) / 2) / k
-
-
 @dataclass
 class Detections:
     """A frame's robots, as arrays in pixels (R rows), and its ball."""
@@ -77,6 +72,7 @@ class ScaleMap:
         w, h = image_size
         self.default = default_px_per_cm
         self.grid = None
+        self.sx = self.sy = 0.0  # grid cells per pixel
         if mapper is not None:
             nu = int(math.ceil((w - 1) / self.CELL_PX)) + 1
             nv = int(math.ceil((h - 1) / self.CELL_PX)) + 1
@@ -97,7 +93,7 @@ class ScaleMap:
                 jac[~good] = np.median(jac[good], axis=0)
                 self.grid = s.reshape(nv, nu)
                 self.jac_grid = jac.reshape(nv, nu, 2, 2)
-                self._sx, self._sy = (nu - 1) / max(w - 1, 1), (nv - 1) / max(h - 1, 1)
+                self.sx, self.sy = (nu - 1) / max(w - 1, 1), (nv - 1) / max(h - 1, 1)
 
     def lookup(self, px: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """Pixels per cm (N,) and field cm per pixel (N, 2, 2; None without a model) at each
@@ -105,7 +101,7 @@ class ScaleMap:
         px = np.ascontiguousarray(np.asarray(px, float).reshape(-1, 2))
         if self.grid is None:
             return np.full(len(px), self.default), None
-        return kernels.grid_lookup(self.grid, self.jac_grid, px, self._sx, self._sy)
+        return kernels.grid_lookup(self.grid, self.jac_grid, px, self.sx, self.sy)
 
     def at(self, px: np.ndarray) -> np.ndarray:
         return self.lookup(px)[0]
@@ -151,29 +147,16 @@ class Detector:
                                  cfg.max_patch_fraction, cfg.min_confidence], float)
         self._ball_area_cm2 = math.pi * self.ball_r_cm ** 2
         self._ball_par = np.array([lay.half, cfg.ball_min_fraction, cfg.ball_max_fraction])
-        self._no_seed_bit = ~np.uint8(SEED_BIT)
+        self._plan_consts = np.array([self._team_area_cm2, cfg.min_patch_fraction * 0.5,
+                                      self._ball_area_cm2, 0.3 * cfg.ball_min_fraction,
+                                      2 * cfg.ball_max_fraction])
+        self._no_grid, self._no_jac = np.zeros((0, 0)), np.zeros((0, 0, 2, 2))
 
     def _class_ids(self) -> np.ndarray:
         c = self.colors  # (swapped for a rebuilt table when the light changes)
         return np.array([c.background_id, c.ball_id, c.line_id])
 
     # --- scale ---------------------------------------------------------------------------
-
-    def _scales(self, px: np.ndarray, team_areas_px: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray]:
-        """Pixels per cm (N,) and field cm per pixel (N, 2, 2) at each point: the model's,
-        else (no model) the team patches' own size tells the scale (smoothed over frames),
-        the same in every direction."""
-        s, jac = self.scale.lookup(px)
-        if not self.scale.known:
-            if len(team_areas_px):
-                est = math.sqrt(float(np.median(team_areas_px)) / self._team_area_cm2)
-                self._auto_scale = est if not self._auto_scale else (0.9 * self._auto_scale
-                                                                     + 0.1 * est)
-            s = np.full(len(px), self._auto_scale or 1.0)
-        if jac is None:
-            jac = np.eye(2)[None] / np.maximum(s, 1e-9)[:, None, None]
-        return s, jac
 
     # --- the frame -----------------------------------------------------------------------
 
@@ -195,41 +178,39 @@ class Detector:
     def detect(self, bgr: np.ndarray) -> Detections:
         step, red = self._steps((bgr.shape[1], bgr.shape[0]))
         self.reduction = red
-        cfg, lay = self.cfg, self.layout
+        lay = self.layout
         # The class of every step-th pixel (rows and columns): BGR565 of every step-th row (a
         # view; each row is contiguous, so OpenCV reads it in place), then the table at every
         # step-th column, and the team-colour and orange blobs labelled in the same pass.
         code = cv2.cvtColor(bgr[::step], cv2.COLOR_BGR2BGR565).view(np.uint16)[:, ::step, 0]
         cls, kinds, blobs = kernels.coarse(code, self.colors.lut, SEED_BIT)
-        blobs *= (step * step, step, step)  # in full pixels
         ball_code = self.colors.ball_id | SEED_BIT
-        s, jac = self._scales(blobs[:, 1:], blobs[kinds != ball_code, 0])
-        role = kernels.plan(kinds, blobs, s, ball_code, self._team_area_cm2,
-                            cfg.min_patch_fraction * 0.5, self._ball_area_cm2,
-                            0.3 * cfg.ball_min_fraction, 2 * cfg.ball_max_fraction)
-        seed_idx = np.flatnonzero(role > 0)
-        ball_idx = np.flatnonzero(role < 0)
+        if not self.scale.known:
+            # No model: the team patches' own size tells the scale (smoothed over frames).
+            team = blobs[kinds != ball_code, 0] * step * step
+            if len(team):
+                est = math.sqrt(float(np.median(team)) / self._team_area_cm2)
+                self._auto_scale = est if not self._auto_scale else (0.9 * self._auto_scale
+                                                                     + 0.1 * est)
+        sm = self.scale
+        role, s, jac = kernels.candidates(
+            kinds, blobs, step, sm.grid if sm.grid is not None else self._no_grid,
+            sm.jac_grid if sm.grid is not None else self._no_jac, sm.sx, sm.sy,
+            sm.default or self._auto_scale or 1.0, ball_code, self._plan_consts)
+        seed_blob = np.flatnonzero(role > 0)
         alts = None
         if (role > 1).any():
-            seed_idx, seeds_px, alts = self._split_blobs(cls, kinds, blobs, role, seed_idx, step)
+            seed_blob, seed_px, alts = self._split_blobs(cls, kinds, blobs, role, seed_blob,
+                                                         step)
         else:
-            seeds_px = blobs[seed_idx, 1:]
-        r, nb = len(seed_idx), len(ball_idx)
+            seed_px = blobs[seed_blob, 1:]
+        # From here on in the fine stage's pixels (reduced `red` times; see `windows`).
+        centres, seed_cls, seeds_s, seeds_m, ball_s, ball_r, half = kernels.fine_inputs(
+            kinds, blobs, role, s, jac, seed_blob, seed_px, red, SEED_BIT, self.ball_r_cm,
+            0.5 * self._lever_cm + lay.half * math.sqrt(2))
+        r, nb = len(seed_blob), len(ball_s)
         if not r and not nb:
             return Detections.none()
-        # From here on in the fine stage's pixels (reduced `red` times; see `windows`).
-        seeds_s = s[seed_idx] / red
-        centres = _reduced(np.concatenate([seeds_px, blobs[ball_idx, 1:]]), red)
-        ball_s = s[ball_idx] / red
-        ball_r = self.ball_r_cm * ball_s
-        # One batch of windows for the robots and the ball candidates: the marker lies within
-        # 7.2 cm of its team patch's centre (lever / 2 + half-diagonal).
-        half = 0
-        if r:
-            half = int(math.ceil(float(seeds_s.max()) * (0.5 * self._lever_cm
-                                                         + lay.half * math.sqrt(2)) + 1.5))
-        if nb:
-            half = max(half, int(math.ceil(float(ball_r.max()) * 1.6 + 2)))
         src, corners = windows.source(bgr, centres, half, red, self.colors)
         if alts is None:
             alt_blob = alt_way = np.full(r, -1)
@@ -257,11 +238,10 @@ class Detector:
         # then the best candidate by size, roundness and continuity with the last ball.
         keep, t, f, centre, conf, ids, dropped, best, score, ball = kernels.fine(
             src, corners, centres, r, 2 * half + 1, self.colors.lut, SEED_BIT,
-            self.colors.nominal_bgr, self._class_ids(), (kinds[seed_idx] & self._no_seed_bit
-                                                       ).astype(np.int64),
-            seeds_s, jac[seed_idx] * red, self._id_index, self._geo, self._limits, alt_blob,
+            self.colors.nominal_bgr, self._class_ids(), seed_cls, seeds_s, seeds_m,
+            self._id_index, self._geo, self._limits, alt_blob,
             alt_way, 0.75 * lay.size_cm, ball_s, ball_r, self._ball_par, self._last_ball, red)
-        team = (kinds[seed_idx[keep]] & self._no_seed_bit).astype(int) - 1
+        team = seed_cls[keep] - 1
         det = Detections(team, ids, _full(t, red), _full(f, red), _full(centre, red), conf,
                          candidates=r + nb, dropped=dropped)
         if best >= 0:

@@ -553,6 +553,63 @@ def plan(kinds, blobs, s, ball_code, team_area_cm2, speck_fraction, ball_area_cm
 
 
 @njit(**_JIT)
+def candidates(kinds, blobs, step, grid, jac_grid, sx, sy, s_default, ball_code, consts):
+    """The coarse blobs (in coarse pixels: scaled to full ones here, in place) with what each
+    is (`plan`), and the pixels per cm (N,) and field cm per pixel (N, 2, 2) at each: from the
+    model's grid (`grid_lookup`), or s_default in every direction where grid is empty (no
+    model). consts: the team patch's area (cm^2), the speck fraction, the ball's area (cm^2)
+    and its least and most fraction."""
+    for i in range(blobs.shape[0]):
+        blobs[i, 0] *= step * step
+        blobs[i, 1] *= step
+        blobs[i, 2] *= step
+    if grid.shape[0] > 0:
+        s, jac = grid_lookup(grid, jac_grid, blobs[:, 1:], sx, sy)
+    else:
+        s = np.full(blobs.shape[0], s_default)
+        jac = np.zeros((blobs.shape[0], 2, 2))
+        for i in range(blobs.shape[0]):
+            jac[i, 0, 0] = jac[i, 1, 1] = 1.0 / max(s_default, 1e-9)
+    role = plan(kinds, blobs, s, ball_code, consts[0], consts[1], consts[2], consts[3],
+                consts[4])
+    return role, s, jac
+
+
+@njit(**_JIT)
+def fine_inputs(kinds, blobs, role, s, jac, seed_blob, seed_px, red, seed_bit, ball_r_cm,
+                reach_cm):
+    """What `fine` takes, in pixels reduced red times: the windows' points (the seeds
+    seed_px, from blobs seed_blob, then the ball candidates, role -1), the seeds' team classes,
+    pixels per cm and field cm per pixel, the ball candidates' pixels per cm and radius, and
+    the windows' half size: the marker lies within reach_cm of its team patch's centre, the
+    ball within 1.6 radii (plus a margin) of its blob's."""
+    r = seed_blob.shape[0]
+    balls = np.flatnonzero(role < 0)
+    pts = np.empty((r + balls.shape[0], 2))
+    off = (red - 1) / 2  # reduced pixel i covers full pixels red i .. red i + red - 1
+    seed_cls = np.empty(r, np.int64)
+    seed_s = np.empty(r)
+    mj = np.empty((r, 2, 2))
+    reach = 0.0
+    for i in range(r):
+        b = seed_blob[i]
+        pts[i, 0], pts[i, 1] = (seed_px[i, 0] - off) / red, (seed_px[i, 1] - off) / red
+        seed_cls[i] = kinds[b] & ~seed_bit
+        seed_s[i] = s[b] / red
+        mj[i] = jac[b] * red
+        reach = max(reach, seed_s[i] * reach_cm + 1.5)
+    ball_s = np.empty(balls.shape[0])
+    ball_r = np.empty(balls.shape[0])
+    for j in range(balls.shape[0]):
+        b = balls[j]
+        pts[r + j, 0], pts[r + j, 1] = (blobs[b, 1] - off) / red, (blobs[b, 2] - off) / red
+        ball_s[j] = s[b] / red
+        ball_r[j] = ball_r_cm * ball_s[j]
+        reach = max(reach, ball_r[j] * 1.6 + 2)
+    return pts, seed_cls, seed_s, mj, ball_s, ball_r, int(math.ceil(reach))
+
+
+@njit(**_JIT)
 def judge(t, f, team_area, id_area, votes_l, votes_r, lever, s, geo, limits):
     """Each pose's confidence, whether it is published, its id and its marker's centre.
 
@@ -744,7 +801,7 @@ def place(px, field, valid_mask, lo, hi, n):
     return inside, theta
 
 
-KERNELS = ("coarse", "plan", "grid_lookup", "fine", "place")
+KERNELS = ("coarse", "candidates", "fine_inputs", "grid_lookup", "fine", "place")
 _warm = False
 
 
@@ -759,7 +816,11 @@ def warm_up() -> None:
     lut = np.zeros(65536, u1)
     coarse(np.zeros((2, 4, 1), np.uint16)[:, ::2, 0], lut, 0x80)  # a strided view
     one, pt = np.ones(1), np.ones((1, 2))
-    plan(np.ones(1, u1), np.ones((1, 3)), one, 0x86, 1.0, 0.5, 1.0, 0.1, 2.0)
+    kinds, blobs = np.ones(1, u1), np.ones((1, 3))
+    for grid in (np.ones((2, 2)), np.zeros((0, 0))):  # with a model and without
+        role, s, jac = candidates(kinds, blobs, 2, grid, np.ones((2, 2, 2, 2)), 1.0, 1.0, 1.0,
+                                  0x86, np.ones(5))
+    fine_inputs(kinds, blobs, role, s, jac, np.zeros(1, i8), pt, 1, 0x80, 1.0, 1.0)
     grid_lookup(np.ones((2, 2)), np.ones((2, 2, 2, 2)), pt, 1.0, 1.0)
     id_index = np.full(256, -1, i8)
     id_index[3] = 0
