@@ -90,6 +90,8 @@ class Pipeline:
         """Use another model from the next frame on (frame-loop thread only)."""
         self.mapper = mapper
         self.version = version if mapper is not None else ""
+        self._camera_cm = (np.asarray(mapper.camera_center_cm, float) if mapper is not None
+                           else None)
         self._image_size = None  # rebuild the detector's scale map for the new model
 
     def reconfigure_(self, cfg: Config) -> None:
@@ -105,6 +107,8 @@ class Pipeline:
         # (for any other mask the kernel's box test is of the whole plane)
         self._box = self._mask_box or (np.full(2, -np.inf), np.full(2, np.inf))
         self._no_mask = np.zeros((0, 0), bool)
+        # the points' heights by their count: 3 R (no ball) or 3 R + 1 (the ball last)
+        self._heights: dict[int, np.ndarray] = {}
         self.robot_z_cm = cfg.markers.robot_height_cm
         self.ball_z_cm = cfg.markers.ball_diameter_cm / 2
         self._image_size = None
@@ -162,26 +166,27 @@ class Pipeline:
             self._pixels_only(det, res)
             return
         n = len(det.team)
-        parts = [det.centre_px, det.rear_px, det.front_px]
-        if det.ball_px is not None:
-            parts.append(np.array([det.ball_px]))
-        px = np.concatenate(parts)
+        ball = det.ball_px
+        px = det.points_px if ball else det.points_px[:-1]
         if not len(px):
             return
-        z = np.full(len(px), self.robot_z_cm)
-        z[3 * n:] = self.ball_z_cm
+        z = self._heights.get(len(px))
+        if z is None:  # the robots' tops, then the ball's centre
+            z = self._heights[len(px)] = np.full(len(px), self.robot_z_cm)
+            z[3 * n:] = self.ball_z_cm
         # All of a frame's points in one run of the model, then down from their heights.
-        field = self.mapper(px, z)
         valid_mask = getattr(self.mapper, "valid_mask", None)
-        inside, theta = kernels.place(px, field, self._no_mask if valid_mask is None
-                                      else valid_mask, *self._box, n)
+        plane = np.ascontiguousarray(self.mapper.map_plane(px))  # (as the kernel is compiled)
+        field, inside, theta = kernels.place(
+            px, plane, self._camera_cm, z,
+            self._no_mask if valid_mask is None else valid_mask, *self._box, n)
         if valid_mask is None and hasattr(self.mapper, "valid"):
             inside &= self.mapper.valid(px)
         if self._mask_box is None:
             inside &= points_in_polygon(self.mask, field)
         # Plain floats from here on (numpy scalars cost more than the arithmetic).
         theta, ok = theta.tolist(), inside.tolist()
-        centre, pix = field[:n].tolist(), det.centre_px.tolist()
+        centre, pix = field[:n].tolist(), px[:n].tolist()
         teams = self.layout.team_colors
         robots = []
         for i, (t, rid, q) in enumerate(zip(det.team.tolist(), det.id.tolist(),
@@ -192,9 +197,9 @@ class Pipeline:
             robots.append(Robot(teams[t], rid, centre[i][0], centre[i][1], theta[i], pix[i][0],
                                 pix[i][1], q))
         res.robots = robots
-        if det.ball_px is not None:
+        if ball:
             if ok[-1]:
                 b = field[-1].tolist()
-                res.ball = Ball(b[0], b[1], det.ball_px[0], det.ball_px[1], det.ball_confidence)
+                res.ball = Ball(b[0], b[1], ball[0], ball[1], det.ball_confidence)
             else:
                 res.outside_mask += 1

@@ -12,14 +12,24 @@ COLORS = ColorTable.build(Config().colors, MarkerLayout.from_config(Config().mar
 
 
 class Windows:
-    """The fine stage's windows, as `kernels.fine` reads them: c1, c2, alpha (W, P)."""
+    """The fine stage's windows as `kernels.fine` reads them, made dense: c1, c2, alpha
+    (W, P), the pixels that `fractions` leaves out (neither a marker colour nor the lines')
+    as carpet."""
 
     def __init__(self, img, centres, half, colors, k=1):
         src, corners = windows.source(img, centres, half, k, colors)
         self.n, self.centre = 2 * half + 1, np.rint(centres)
-        self.c1, self.c2, self.alpha = kernels.fractions(
+        start, du, dv, c1, c2, alpha = kernels.fractions(
             src, corners, self.n, colors.lut, SEED_BIT, colors.nominal_bgr,
-            colors.background_id, colors.ball_id)
+            colors.background_id, colors.ball_id, colors.line_id)
+        shape = (len(corners), self.n * self.n)
+        self.c1 = np.full(shape, colors.background_id, np.uint8)
+        self.c2 = self.c1.copy()
+        self.alpha = np.ones(shape, np.float32)
+        for w in range(len(corners)):
+            e = slice(start[w], start[w + 1])
+            p = (dv[e] + half) * self.n + du[e] + half
+            self.c1[w, p], self.c2[w, p], self.alpha[w, p] = c1[e], c2[e], alpha[e]
 
     def weight(self, k):
         return self.alpha * (self.c1 == k) + (1 - self.alpha) * (self.c2 == k)

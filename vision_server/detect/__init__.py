@@ -40,23 +40,30 @@ def _full(px: np.ndarray, k: int) -> np.ndarray:
 
 @dataclass
 class Detections:
-    """A frame's robots, as arrays in pixels (R rows), and its ball."""
+    """A frame's robots (R) and ball, in pixels; the points as one array, as the map stage
+    takes them."""
 
     team: np.ndarray  # (R,) index into the layout's team colours
     id: np.ndarray  # (R,)
-    rear_px: np.ndarray  # (R, 2) the team patch's centre
-    front_px: np.ndarray  # (R, 2) the centre of the two ID patches
-    centre_px: np.ndarray  # (R, 2) the centre of the marker (the robot's top)
+    points_px: np.ndarray  # (3 R + 1, 2): the markers' centres, the team patches' centres
+    # (rear points), the ID patches' centres (front points), then the ball's (NaN: none)
     confidence: np.ndarray  # (R,)
-    ball_px: tuple[float, float] | None = None
     ball_confidence: float = 0.0
     candidates: int = 0
     dropped: int = 0  # patterns seen but not published (ambiguous, incomplete, duplicate)
 
     @classmethod
     def none(cls) -> Detections:
-        no = np.zeros((0, 2))
-        return cls(np.zeros(0, int), np.zeros(0, int), no, no, no, np.zeros(0))
+        return cls(np.zeros(0, int), np.zeros(0, int), np.full((1, 2), np.nan), np.zeros(0))
+
+    @property
+    def centre_px(self) -> np.ndarray:
+        return self.points_px[:len(self.team)]
+
+    @property
+    def ball_px(self) -> tuple[float, float] | None:
+        b = self.points_px[-1]
+        return (float(b[0]), float(b[1])) if np.isfinite(b[0]) else None
 
 
 class ScaleMap:
@@ -236,17 +243,15 @@ class Detector:
         # leaving it out would pull the centre away from it by up to half a centimetre; a
         # field line is white too, but it only reaches that far in where the ball hides it),
         # then the best candidate by size, roundness and continuity with the last ball.
-        keep, t, f, centre, conf, ids, dropped, best, score, ball = kernels.fine(
+        keep, points, conf, ids, dropped, best, score = kernels.fine(
             src, corners, centres, r, 2 * half + 1, self.colors.lut, SEED_BIT,
             self.colors.nominal_bgr, self._class_ids(), seed_cls, seeds_s, seeds_m,
             self._id_index, self._geo, self._limits, alt_blob,
             alt_way, 0.75 * lay.size_cm, ball_s, ball_r, self._ball_par, self._last_ball, red)
-        team = seed_cls[keep] - 1
-        det = Detections(team, ids, _full(t, red), _full(f, red), _full(centre, red), conf,
+        det = Detections(seed_cls[keep] - 1, ids, _full(points, red), conf,
                          candidates=r + nb, dropped=dropped)
         if best >= 0:
-            self._last_ball = _full(ball, red)
-            det.ball_px = tuple(self._last_ball.tolist())
+            self._last_ball = det.points_px[-1].copy()
             det.ball_confidence = min(1.0, score)
         return det
 

@@ -119,13 +119,19 @@ def coarse(code, lut, seed_bit):
 
 
 @njit(**_JIT)
-def fractions(src, corners, n, lut, seed_bit, nominal, bg, ball_id):
-    """The colour fractions (c1, c2, alpha) of n x n windows of a BGR image.
+def fractions(src, corners, n, lut, seed_bit, nominal, bg, ball_id, line_id):
+    """The colour fractions of n x n windows of a BGR image, as a list of the pixels that
+    hold a marker colour or the lines' (the rest, carpet and body, add nothing downstream).
 
     src the image, corners (W, 2) each window's top-left pixel (u, v); pixels beyond the
     image are the carpet. lut the class of each BGR565 code (`ColorTable.lut`, seed_bit
     cleared here), nominal (K, 3) the configured colour of each class, bg the carpet's class,
-    ball_id the last marker class (classes 1..ball_id are the marker colours).
+    ball_id the last marker class (classes 1..ball_id are the marker colours), line_id the
+    lines' class.
+
+    Returns start (W + 1,): window w's pixels are entries start[w] .. start[w + 1] - 1 of du,
+    dv (offsets from the window's centre), c1, c2 (classes) and alpha (the share of c1; c2
+    has the rest, and c1 == c2 off edges).
 
     Each pixel is a blend of two classes, found by projecting its colour onto the line between
     the two classes' colours as measured on the window's pure pixels (a per-robot colour
@@ -136,9 +142,11 @@ def fractions(src, corners, n, lut, seed_bit, nominal, bg, ball_id):
     nw = corners.shape[0]
     k = nominal.shape[0]
     p_n = n * n
-    c1 = np.full((nw, p_n), bg, np.uint8)
-    c2 = np.full((nw, p_n), bg, np.uint8)
-    alpha = np.ones((nw, p_n), np.float32)
+    start = np.zeros(nw + 1, np.int64)
+    du, dv = np.empty(nw * p_n, np.int32), np.empty(nw * p_n, np.int32)
+    c1, c2 = np.empty(nw * p_n, np.uint8), np.empty(nw * p_n, np.uint8)
+    alpha = np.empty(nw * p_n, np.float32)
+    n_out = 0
     # Only the window's inscribed disk is read (the callers size windows so that what they
     # look for lies within it): the corners are carpet. Row y's pixels x0[y] .. x1[y] - 1.
     half = n // 2
@@ -161,6 +169,8 @@ def fractions(src, corners, n, lut, seed_bit, nominal, bg, ball_id):
     clear = np.uint8(255 - seed_bit)
     marker = np.zeros(256, np.bool_)
     marker[1:ball_id + 1] = True
+    listed = marker.copy()
+    listed[line_id] = True
     for w in range(nw):
         u0, v0 = corners[w, 0], corners[w, 1]
         for y in range(n):
@@ -206,103 +216,92 @@ def fractions(src, corners, n, lut, seed_bit, nominal, bg, ball_id):
                 mu[c, ch] = mu[c, ch] / count[c] if count[c] > 0 else nominal[c, ch]
         for y in range(n):
             for x in range(x0[y], x1[y]):
-                p = y * n + x
                 own = img[y + 1, x + 1]
-                c1[w, p] = own
-                c2[w, p] = own
+                best_a, best_1, best_2 = 1.0, own, own
                 # Only blends with a marker colour matter (the carpet's speckle never does).
-                if pure[y, x] or not near[y, x]:
-                    continue
-                nb[0], nb[1] = img[y, x + 1], img[y + 2, x + 1]  # up, down
-                nb[2], nb[3] = img[y + 1, x], img[y + 1, x + 2]  # left, right
-                lo, hi = 255, -1
-                for q in range(4):
-                    if nb[q] != own:
-                        lo, hi = min(lo, nb[q]), max(hi, nb[q])
-                # The candidate pairs: the pixel's class with its smallest and its largest
-                # differing neighbour class, and the classes on either side of it (a
-                # yellow-cyan seam can read as a third colour, light green). The pair whose
-                # line between the two classes' colours passes closest to the pixel's colour
-                # wins; its position along the line is the share.
-                best, best_a, best_1, best_2 = np.inf, 1.0, own, own
-                seen[:] = -1
-                for q in range(4):
-                    if q == 0:
-                        fa, fb = own, lo
-                    elif q == 1:
-                        fa, fb = own, hi
-                    elif q == 2:
-                        fa, fb = nb[0], nb[1]
-                    else:
-                        fa, fb = nb[2], nb[3]
-                    if fa == fb:
-                        continue
-                    # A pair already fitted (in either order: the same line) is not fitted
-                    # again; at a straight edge all four are the same pair.
-                    key = min(fa, fb) * 256 + max(fa, fb)
-                    if key == seen[0] or key == seen[1] or key == seen[2]:
-                        continue
-                    seen[min(q, 2)] = key
-                    dd, od, oo = 0.0, 0.0, 0.0
-                    for ch in range(3):
-                        off = col[y, x, ch] - mu[fa, ch]
-                        d = mu[fa, ch] - mu[fb, ch]
-                        dd += d * d
-                        od += off * d
-                        oo += off * off
-                    dd = max(dd, 1e-3)
-                    # colour = mb + t (ma - mb)  <=>  colour - ma = (t - 1) d
-                    tm1 = min(max(od / dd, -1.0), 0.0)
-                    res = oo - (2 * od - tm1 * dd) * tm1
-                    if res < best:
-                        best, best_a, best_1, best_2 = res, tm1 + 1.0, fa, fb
-                c1[w, p] = best_1
-                c2[w, p] = best_2
-                alpha[w, p] = best_a
-    return c1, c2, alpha
+                if not (pure[y, x] or not near[y, x]):
+                    best_a, best_1, best_2 = _unmix_pixel(col, img, mu, y, x, nb, seen)
+                if listed[best_1] or listed[best_2]:
+                    du[n_out], dv[n_out] = x - half, y - half
+                    c1[n_out], c2[n_out], alpha[n_out] = best_1, best_2, best_a
+                    n_out += 1
+        start[w + 1] = n_out
+    return start, du, dv, c1, c2, alpha
+
+
+@njit(inline="always", **_JIT)  # (a call per edge pixel, with its arrays, costs more)
+def _unmix_pixel(col, img, mu, y, x, nb, seen):
+    """The blend (alpha, c1, c2) of window pixel (y, x) (in `img`, padded by one) that
+    explains its colour best; see `fractions`."""
+    own = img[y + 1, x + 1]
+    nb[0], nb[1] = img[y, x + 1], img[y + 2, x + 1]  # up, down
+    nb[2], nb[3] = img[y + 1, x], img[y + 1, x + 2]  # left, right
+    lo, hi = 255, -1
+    for q in range(4):
+        if nb[q] != own:
+            lo, hi = min(lo, nb[q]), max(hi, nb[q])
+    # The candidate pairs: the pixel's class with its smallest and its largest
+    # differing neighbour class, and the classes on either side of it (a
+    # yellow-cyan seam can read as a third colour, light green). The pair whose
+    # line between the two classes' colours passes closest to the pixel's colour
+    # wins; its position along the line is the share.
+    best, best_a, best_1, best_2 = np.inf, 1.0, own, own
+    seen[:] = -1
+    for q in range(4):
+        if q == 0:
+            fa, fb = own, lo
+        elif q == 1:
+            fa, fb = own, hi
+        elif q == 2:
+            fa, fb = nb[0], nb[1]
+        else:
+            fa, fb = nb[2], nb[3]
+        if fa == fb:
+            continue
+        # A pair already fitted (in either order: the same line) is not fitted
+        # again; at a straight edge all four are the same pair.
+        key = min(fa, fb) * 256 + max(fa, fb)
+        if key == seen[0] or key == seen[1] or key == seen[2]:
+            continue
+        seen[min(q, 2)] = key
+        dd, od, oo = 0.0, 0.0, 0.0
+        for ch in range(3):
+            off = col[y, x, ch] - mu[fa, ch]
+            d = mu[fa, ch] - mu[fb, ch]
+            dd += d * d
+            od += off * d
+            oo += off * off
+        dd = max(dd, 1e-3)
+        # colour = mb + t (ma - mb)  <=>  colour - ma = (t - 1) d
+        tm1 = min(max(od / dd, -1.0), 0.0)
+        res = oo - (2 * od - tm1 * dd) * tm1
+        if res < best:
+            best, best_a, best_1, best_2 = res, tm1 + 1.0, fa, fb
+    return best_a, best_1, best_2
 
 
 @njit(**_JIT)
-def _box(n, half, lo_u, hi_u, lo_v, hi_v):
-    """The window's pixels (x0, x1, y0, y1, ends excluded) whose offsets from its centre lie
-    within [lo_u, hi_u] x [lo_v, hi_v]: the loops below visit only those (a disk or a marker
-    is a fraction of its window). Empty where a bound is not finite."""
-    if not (np.isfinite(lo_u) and np.isfinite(hi_u) and np.isfinite(lo_v)
-            and np.isfinite(hi_v)):
-        return 0, 0, 0, 0
-    x0 = min(max(int(math.ceil(lo_u)) + half, 0), n)
-    x1 = min(max(int(math.floor(hi_u)) + half + 1, x0), n)
-    y0 = min(max(int(math.ceil(lo_v)) + half, 0), n)
-    y1 = min(max(int(math.floor(hi_v)) + half + 1, y0), n)
-    return x0, x1, y0, y1
-
-
-@njit(**_JIT)
-def _disk_centroid(wt, n, half, cu, cv, qu, qv, radius):
-    """Weight and centroid of wt (P,) within radius of (qu, qv), all in absolute pixels."""
+def _disk_centroid(du, dv, wt, cnt, cu, cv, qu, qv, radius):
+    """Weight and centroid of the first cnt listed pixels' wt (offsets du, dv from the window
+    centre (cu, cv)) within radius of (qu, qv), all in absolute pixels."""
     m, su, sv = 0.0, 0.0, 0.0
     r2 = radius * radius
-    x0, x1, y0, y1 = _box(n, half, qu - cu - radius, qu - cu + radius, qv - cv - radius,
-                          qv - cv + radius)
-    for y in range(y0, y1):
-        dv = y - half
-        ev = cv + dv - qv
-        for x in range(x0, x1):
-            du = x - half
-            eu = cu + du - qu
-            if eu * eu + ev * ev < r2:
-                wp = wt[y * n + x]
-                m += wp
-                su += wp * du
-                sv += wp * dv
+    eu0, ev0 = cu - qu, cv - qv
+    for q in range(cnt):
+        eu, ev = eu0 + du[q], ev0 + dv[q]
+        if eu * eu + ev * ev < r2:
+            m += wt[q]
+            su += wt[q] * du[q]
+            sv += wt[q] * dv[q]
     if m > 0:
         return m, cu + su / m, cv + sv / m
     return m, np.nan, np.nan
 
 
 @njit(**_JIT)
-def poses(c1, c2, alpha, half, centre, seeds, team_cls, s, mj, id_index, geo):
-    """Each robot's pose from its window; see `Detector._robots` for the steps.
+def poses(start, pdu, pdv, c1, c2, alpha, centre, seeds, team_cls, s, mj, id_index, geo):
+    """Each robot's pose from its window (windows 0 .. R - 1 of `fractions`' list, start ..
+    alpha, centred at centre); see `Detector.detect` for the steps.
 
     seeds (R, 2) the team patches' coarse centres, team_cls (R,) their classes, s (R,) pixels
     per cm, mj (R, 2, 2) field cm per pixel (columns u and v), id_index (256,) each class's
@@ -316,8 +315,9 @@ def poses(c1, c2, alpha, half, centre, seeds, team_cls, s, mj, id_index, geo):
     lever_cm, half_cm, a_team, a0, a1, b0, b1, fa0, fa1, grow_px = (
         geo[0], geo[1], geo[2], geo[3], geo[4], geo[5], geo[6], geo[7], geo[8], geo[9])
     r_n = seeds.shape[0]
-    n = 2 * half + 1
-    p_n = n * n
+    p_n = 1
+    for i in range(r_n):
+        p_n = max(p_n, start[i + 1] - start[i])
     n_ids = 0
     for c in range(256):
         n_ids = max(n_ids, id_index[c] + 1)
@@ -328,25 +328,36 @@ def poses(c1, c2, alpha, half, centre, seeds, team_cls, s, mj, id_index, geo):
     votes_l = np.zeros((r_n, n_ids))
     votes_r = np.zeros((r_n, n_ids))
     lever = np.full(r_n, np.nan)
-    tw = np.empty(p_n)
-    iw = np.empty(p_n)
+    # Per robot, the list of its window's pixels that carry team or ID colour (the rest add
+    # nothing to any sum below): offsets, the team and the ID colours' weights, the ID
+    # colours' indices and the share of the first.
+    du, dv = np.empty(p_n), np.empty(p_n)
+    tw, iw, share = np.empty(p_n), np.empty(p_n), np.empty(p_n)
+    j1s, j2s = np.empty(p_n, np.int64), np.empty(p_n, np.int64)
     bb = np.empty(p_n)
     front = np.empty(p_n, np.bool_)
     for i in range(r_n):
         cu, cv, si = centre[i, 0], centre[i, 1], s[i]
         m00, m01, m10, m11 = mj[i, 0, 0], mj[i, 0, 1], mj[i, 1, 0], mj[i, 1, 1]
         tc = team_cls[i]
-        for p in range(p_n):
-            a_, k1, k2 = alpha[i, p], c1[i, p], c2[i, p]
-            tw[p] = (a_ if k1 == tc else 0.0) + (1.0 - a_ if k2 == tc else 0.0)
-            iw[p] = (a_ if id_index[k1] >= 0 else 0.0) + (1.0 - a_ if id_index[k2] >= 0 else 0.0)
+        cnt = 0
+        for e in range(start[i], start[i + 1]):
+            a_, k1, k2 = alpha[e], c1[e], c2[e]
+            j1, j2 = id_index[k1], id_index[k2]
+            t_w = (a_ if k1 == tc else 0.0) + (1.0 - a_ if k2 == tc else 0.0)
+            i_w = (a_ if j1 >= 0 else 0.0) + (1.0 - a_ if j2 >= 0 else 0.0)
+            if t_w > 0 or i_w > 0:
+                du[cnt], dv[cnt] = pdu[e], pdv[e]
+                tw[cnt], iw[cnt], share[cnt], j1s[cnt], j2s[cnt] = t_w, i_w, a_, j1, j2
+                cnt += 1
         # 0: the team patch's core around the seed, then the ID colour around that, pulled
         # towards its densest part (mean shift): a touching neighbour's ID squares are in the
         # first ring too, but they lose the second.
-        _, tu, tv = _disk_centroid(tw, n, half, cu, cv, seeds[i, 0], seeds[i, 1], 2.2 * si)
-        _, fu, fv = _disk_centroid(iw, n, half, cu, cv, tu, tv,
+        _, tu, tv = _disk_centroid(du, dv, tw, cnt, cu, cv, seeds[i, 0], seeds[i, 1], 2.2 * si)
+        _, fu, fv = _disk_centroid(du, dv, iw, cnt, cu, cv, tu, tv,
                                    (lever_cm + half_cm * 0.9) * si)
-        m, gu, gv = _disk_centroid(iw, n, half, cu, cv, fu, fv, 0.8 * half_cm * math.sqrt(2) * si)
+        m, gu, gv = _disk_centroid(du, dv, iw, cnt, cu, cv, fu, fv,
+                                   0.8 * half_cm * math.sqrt(2) * si)
         if m > 0:
             fu, fv = gu, gv
         # 1, 2: oriented masks of the patches in the current pose (they keep touching robots
@@ -373,56 +384,34 @@ def poses(c1, c2, alpha, half, centre, seeds, team_cls, s, mj, id_index, geo):
             dbu, dbv = bu * m00 + bv * m10, bu * m01 + bv * m11
             a_off = dau * (xu - cu) + dav * (xv - cv)
             b_off = dbu * (xu - cu) + dbv * (xv - cv)
-            # The masks' box: the offsets of the corners of their rectangle in (a, b).
-            det = dau * dbv - dav * dbu
-            lo_u = lo_v = np.inf
-            hi_u = hi_v = -np.inf
-            for ca in (min(ta_mid - ta_half, fa_mid - fa_half),
-                       max(ta_mid + ta_half, fa_mid + fa_half)):
-                for cb in (b_mid - b_half, b_mid + b_half):
-                    ea, eb = ca + a_off, cb + b_off
-                    ou, ov = (dbv * ea - dav * eb) / det, (dau * eb - dbu * ea) / det
-                    lo_u, hi_u = min(lo_u, ou), max(hi_u, ou)
-                    lo_v, hi_v = min(lo_v, ov), max(hi_v, ov)
-            x0, x1, y0, y1 = _box(n, half, lo_u, hi_u, lo_v, hi_v)
             ta = tsu = tsv = ia = isu = isv = 0.0
-            for y in range(y0, y1):
-                dv = y - half
-                for x in range(x0, x1):
-                    du = x - half
-                    p = y * n + x
-                    b = dbu * du + dbv * dv - b_off
-                    bb[p] = b
-                    front[p] = False
-                    if abs(b - b_mid) > b_half:
-                        continue
-                    a = dau * du + dav * dv - a_off
-                    if abs(a - ta_mid) <= ta_half:
-                        ta += tw[p]
-                        tsu += tw[p] * du
-                        tsv += tw[p] * dv
-                    if abs(a - fa_mid) <= fa_half:
-                        front[p] = True
-                        ia += iw[p]
-                        isu += iw[p] * du
-                        isv += iw[p] * dv
+            for q in range(cnt):
+                b = dbu * du[q] + dbv * dv[q] - b_off
+                bb[q] = b
+                front[q] = False
+                if abs(b - b_mid) > b_half:
+                    continue
+                a = dau * du[q] + dav * dv[q] - a_off
+                if abs(a - ta_mid) <= ta_half:
+                    ta += tw[q]
+                    tsu += tw[q] * du[q]
+                    tsv += tw[q] * dv[q]
+                if abs(a - fa_mid) <= fa_half:
+                    front[q] = True
+                    ia += iw[q]
+                    isu += iw[q] * du[q]
+                    isv += iw[q] * dv[q]
             tu, tv = (cu + tsu / ta, cv + tsv / ta) if ta > 0 else (np.nan, np.nan)
             fu, fv = (cu + isu / ia, cv + isv / ia) if ia > 0 else (np.nan, np.nan)
         team_area[i], id_area[i] = ta, ia
-        # Votes: each ID colour's weight inside the left and the right square (the last
-        # pass's box holds them).
-        for y in range(y0, y1):
-            for x in range(x0, x1):
-                p = y * n + x
-                if not front[p]:
-                    continue
-                a_ = alpha[i, p]
-                j1, j2 = id_index[c1[i, p]], id_index[c2[i, p]]
-                votes = votes_l if bb[p] > 0 else votes_r
-                if j1 >= 0:
-                    votes[i, j1] += a_
-                if j2 >= 0:
-                    votes[i, j2] += 1.0 - a_
+        # Votes: each ID colour's weight inside the left and the right square.
+        for q in range(cnt):
+            if front[q]:
+                votes = votes_l if bb[q] > 0 else votes_r
+                if j1s[q] >= 0:
+                    votes[i, j1s[q]] += share[q]
+                if j2s[q] >= 0:
+                    votes[i, j2s[q]] += 1.0 - share[q]
         kl, kr = np.argmax(votes_l[i]), np.argmax(votes_r[i])
         # Where the two squares differ in colour, the front point is the midpoint of each
         # colour's own centroid, not their joint centroid: a colour that compression or
@@ -430,25 +419,20 @@ def poses(c1, c2, alpha, half, centre, seeds, team_cls, s, mj, id_index, geo):
         # is taken in its own square and most of a pixel beyond the seam (a yellow-cyan seam
         # that blurs into light green is then not counted as the other one).
         ml = lsu = lsv = mr = rsu = rsv = 0.0
-        for y in range(y0, y1):
-            dv = y - half
-            for x in range(x0, x1):
-                p = y * n + x
-                if not front[p]:
-                    continue
-                du = x - half
-                a_ = alpha[i, p]
-                j1, j2 = id_index[c1[i, p]], id_index[c2[i, p]]
-                if bb[p] > -grow_b:
-                    wl = (a_ if j1 == kl else 0.0) + (1.0 - a_ if j2 == kl else 0.0)
-                    ml += wl
-                    lsu += wl * du
-                    lsv += wl * dv
-                if bb[p] < grow_b:
-                    wr = (a_ if j1 == kr else 0.0) + (1.0 - a_ if j2 == kr else 0.0)
-                    mr += wr
-                    rsu += wr * du
-                    rsv += wr * dv
+        for q in range(cnt):
+            if not front[q]:
+                continue
+            a_, j1, j2 = share[q], j1s[q], j2s[q]
+            if bb[q] > -grow_b:
+                wl = (a_ if j1 == kl else 0.0) + (1.0 - a_ if j2 == kl else 0.0)
+                ml += wl
+                lsu += wl * du[q]
+                lsv += wl * dv[q]
+            if bb[q] < grow_b:
+                wr = (a_ if j1 == kr else 0.0) + (1.0 - a_ if j2 == kr else 0.0)
+                mr += wr
+                rsu += wr * du[q]
+                rsv += wr * dv[q]
         if kl != kr and ml > 0 and mr > 0:
             fu = cu + (lsu / ml + rsu / mr) / 2
             fv = cv + (lsv / ml + rsv / mr) / 2
@@ -459,37 +443,30 @@ def poses(c1, c2, alpha, half, centre, seeds, team_cls, s, mj, id_index, geo):
 
 
 @njit(**_JIT)
-def ball_moments(c1, c2, alpha, half, centre, pts, r_px, ball_id, line_id):
-    """For each ball candidate: (B, 6) sums of the orange within 1.5 radii of its coarse
-    centre times [1, du, dv, du^2, dv^2, du dv] (offsets from the window's centre), and (B, 2)
-    its centre (see `Detector._ball`)."""
+def ball_moments(start, pdu, pdv, c1, c2, alpha, first, centre, pts, r_px, ball_id, line_id):
+    """For each ball candidate (window first + i of `fractions`' list, centred at centre[i]):
+    (B, 6) sums of the orange within 1.5 radii of its coarse centre times [1, du, dv, du^2,
+    dv^2, du dv] (offsets from the window's centre), and (B, 2) its centre (see
+    `Detector.detect`)."""
     b_n = pts.shape[0]
-    n = 2 * half + 1
-    p_n = n * n
     mo = np.zeros((b_n, 6))
     out = np.empty((b_n, 2))
-    ow = np.empty(p_n)
-    ww = np.empty(p_n)
     for i in range(b_n):
         cu, cv, r = centre[i, 0], centre[i, 1], r_px[i]
-        for p in range(p_n):
-            a_, k1, k2 = alpha[i, p], c1[i, p], c2[i, p]
-            ow[p] = (a_ if k1 == ball_id else 0.0) + (1.0 - a_ if k2 == ball_id else 0.0)
-            ww[p] = (a_ if k1 == line_id else 0.0) + (1.0 - a_ if k2 == line_id else 0.0)
+        e0, e1 = start[first + i], start[first + i + 1]
         r2 = (1.5 * r) ** 2
-        for y in range(n):
-            dv = y - half
-            for x in range(n):
-                du = x - half
-                eu, ev = cu + du - pts[i, 0], cv + dv - pts[i, 1]
-                if eu * eu + ev * ev < r2:
-                    wp = ow[y * n + x]
-                    mo[i, 0] += wp
-                    mo[i, 1] += wp * du
-                    mo[i, 2] += wp * dv
-                    mo[i, 3] += wp * du * du
-                    mo[i, 4] += wp * dv * dv
-                    mo[i, 5] += wp * du * dv
+        for e in range(e0, e1):
+            a_, k1, k2 = alpha[e], c1[e], c2[e]
+            wp = (a_ if k1 == ball_id else 0.0) + (1.0 - a_ if k2 == ball_id else 0.0)
+            du, dv = pdu[e], pdv[e]
+            eu, ev = cu + du - pts[i, 0], cv + dv - pts[i, 1]
+            if wp > 0 and eu * eu + ev * ev < r2:
+                mo[i, 0] += wp
+                mo[i, 1] += wp * du
+                mo[i, 2] += wp * dv
+                mo[i, 3] += wp * du * du
+                mo[i, 4] += wp * dv * dv
+                mo[i, 5] += wp * du * dv
         if mo[i, 0] > 0:
             qu, qv = cu + mo[i, 1] / mo[i, 0], cv + mo[i, 2] / mo[i, 0]
         else:
@@ -499,17 +476,17 @@ def ball_moments(c1, c2, alpha, half, centre, pts, r_px, ball_id, line_id):
         ro2, rw2 = (r + 1.0) ** 2, (0.8 * r) ** 2
         for _ in range(2):
             m = su = sv = 0.0
-            for y in range(n):
-                dv = y - half
-                for x in range(n):
-                    du = x - half
-                    eu, ev = cu + du - qu, cv + dv - qv
-                    e2 = eu * eu + ev * ev
-                    wp = (ow[y * n + x] if e2 < ro2 else 0.0) + (ww[y * n + x] if e2 < rw2
-                                                                  else 0.0)
-                    m += wp
-                    su += wp * du
-                    sv += wp * dv
+            for e in range(e0, e1):
+                a_, k1, k2 = alpha[e], c1[e], c2[e]
+                ow = (a_ if k1 == ball_id else 0.0) + (1.0 - a_ if k2 == ball_id else 0.0)
+                ww = (a_ if k1 == line_id else 0.0) + (1.0 - a_ if k2 == line_id else 0.0)
+                du, dv = pdu[e], pdv[e]
+                eu, ev = cu + du - qu, cv + dv - qv
+                e2 = eu * eu + ev * ev
+                wp = (ow if e2 < ro2 else 0.0) + (ww if e2 < rw2 else 0.0)
+                m += wp
+                su += wp * du
+                sv += wp * dv
             if m > 0:
                 qu, qv = cu + su / m, cv + sv / m
         out[i, 0], out[i, 1] = qu, qv
@@ -751,44 +728,55 @@ def fine(src, corners, pts, r, n, lut, seed_bit, nominal, class_ids, seed_cls, s
     distance from a robot's centre inside which orange is not the ball (cm) and the ball's
     least and most area (fractions of its own); last_ball in full pixels (NaN: none).
 
-    Returns the published robots' rows (indices into the seeds), their team patch centroid,
-    front point, marker centre, confidence and id; how many patterns were dropped; and the
-    ball's candidate index (-1: none), score and centre."""
+    Returns the published robots' rows (indices into the seeds); for M of them, (3 M + 1, 2)
+    points: their markers' centres, their team patches' centroids (rear points), their front
+    points, then the ball's centre (NaN: none); their confidences and ids; how many patterns
+    were dropped; and the ball's candidate index (-1: none) and score."""
     bg, ball_id, line_id = class_ids[0], class_ids[1], class_ids[2]
-    c1, c2, alpha = fractions(src, corners, n, lut, seed_bit, nominal, bg, ball_id)
-    half = n // 2
+    start, pdu, pdv, c1, c2, alpha = fractions(src, corners, n, lut, seed_bit, nominal, bg,
+                                               ball_id, line_id)
     centre = np.rint(pts)  # each window's centre pixel
-    t, f, ta, ia, vl, vr, lever = poses(c1[:r], c2[:r], alpha[:r], half, centre[:r], pts[:r],
+    t, f, ta, ia, vl, vr, lever = poses(start, pdu, pdv, c1, c2, alpha, centre[:r], pts[:r],
                                         seed_cls, s, mj, id_index, geo)
     conf, ok, ids, mid = judge(t, f, ta, ia, vl, vr, lever, s, geo, limits)
     set_aside = best_splits(ok, conf, alt_blob, alt_way)
     keep = np.flatnonzero(select(ok, conf, mid, s, seed_cls, ids, min_gap_cm))
     dropped = r - set_aside - keep.shape[0]
+    m = keep.shape[0]
+    out = np.full((3 * m + 1, 2), np.nan)
+    for j in range(m):
+        i = keep[j]
+        for d in range(2):
+            out[j, d], out[m + j, d], out[2 * m + j, d] = mid[i, d], t[i, d], f[i, d]
     best, score = -1, 0.0
-    ball = np.full(2, np.nan)
     if pts.shape[0] > r:
-        mo, cen = ball_moments(c1[r:], c2[r:], alpha[r:], half, centre[r:], pts[r:], ball_r,
+        mo, cen = ball_moments(start, pdu, pdv, c1, c2, alpha, r, centre[r:], pts[r:], ball_r,
                                ball_id, line_id)
-        best, score = best_ball(mo, cen, ball_s, ball_r, mid[keep], ball_par[0], last_ball, k,
+        best, score = best_ball(mo, cen, ball_s, ball_r, out[:m], ball_par[0], last_ball, k,
                                 ball_par[1], ball_par[2])
         if best >= 0:
-            ball[0], ball[1] = cen[best, 0], cen[best, 1]
-    return (keep, t[keep], f[keep], mid[keep], conf[keep], ids[keep], dropped, best, score,
-            ball)
+            out[3 * m, 0], out[3 * m, 1] = cen[best, 0], cen[best, 1]
+    return keep, out, conf[keep], ids[keep], dropped, best, score
 
 
 @njit(**_JIT)
-def place(px, field, valid_mask, lo, hi, n):
-    """Which of a frame's mapped points count, and the robots' headings.
+def place(px, plane, camera_cm, z_cm, valid_mask, lo, hi, n):
+    """A frame's mapped points in field cm, which of them count, and the robots' headings.
 
-    px (N, 2) pixels and field (N, 2) their field cm: the robots' centres, rear and front
-    points (n each), then the ball's. A point counts if it is finite, inside the field's box
-    [lo, hi] and at a pixel of valid_mask (the model's fitted region; (0, 0): everywhere).
-    Returns inside (N,) and theta (n,) in rad, from the rear to the front point."""
+    px (N, 2) pixels and plane (N, 2) the model's field cm on the plane z = 0: the robots'
+    centres, rear and front points (n each), then the ball's. Each is moved along its ray
+    towards the camera's centre to its height z_cm (as `calib.mappers.parallax`). A point
+    counts if it is finite, inside the field's box [lo, hi] and at a pixel of valid_mask (the
+    model's fitted region; (0, 0): everywhere). Returns field (N, 2), inside (N,) and theta
+    (n,) in rad, from the rear to the front point."""
+    field = np.empty(plane.shape)
     inside = np.empty(px.shape[0], np.bool_)
     mh, mw = valid_mask.shape
     for i in range(px.shape[0]):
-        x, y = field[i, 0], field[i, 1]
+        shrink = 1.0 - z_cm[i] / camera_cm[2]
+        x = camera_cm[0] + (plane[i, 0] - camera_cm[0]) * shrink
+        y = camera_cm[1] + (plane[i, 1] - camera_cm[1]) * shrink
+        field[i, 0], field[i, 1] = x, y
         ok = np.isfinite(x) and np.isfinite(y) and lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1]
         if ok and mh > 0:
             u, v = int(np.rint(px[i, 0])), int(np.rint(px[i, 1]))
@@ -798,7 +786,7 @@ def place(px, field, valid_mask, lo, hi, n):
     for i in range(n):
         theta[i] = math.atan2(field[2 * n + i, 1] - field[n + i, 1],
                               field[2 * n + i, 0] - field[n + i, 0])
-    return inside, theta
+    return field, inside, theta
 
 
 KERNELS = ("coarse", "candidates", "fine_inputs", "grid_lookup", "fine", "place")
@@ -830,5 +818,5 @@ def warm_up() -> None:
          id_index, np.ones(10), np.ones(5), none, none, 1.0, one, one, np.ones(3),
          np.full(2, np.nan), 1)
     box = np.ones(2)
-    place(pt, pt, np.ones((1, 1), np.bool_), box, box, 0)
+    place(pt, pt, np.ones(3), one, np.ones((1, 1), np.bool_), box, box, 0)
     _warm = True
