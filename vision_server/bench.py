@@ -248,7 +248,10 @@ def run_latency_bench(frames: int = 1200, fps: float = 120.0, progress=None) -> 
                 self.state = "ended"
                 return None
             next(self.pacer)
-            f = Frame(self.i, time.time(), imgs[self.i % len(imgs)])
+            # A fresh buffer, as a camera's read decodes into (the same preloaded array every
+            # time would be one no camera hands over: cold in memory, 60 frames ago).
+            img = imgs[self.i % len(imgs)].copy()
+            f = Frame(self.i, time.time(), img)
             self.i += 1
             return f
 

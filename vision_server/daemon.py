@@ -155,11 +155,12 @@ class Daemon:
 
     def _process_(self, frame: Frame) -> None:
         """One frame through the pipeline and out to every sink (frame-loop thread only)."""
-        self.health.check(frame)
+        taken = time.monotonic()
         res = self.pipeline.process(frame)
         for s in self.sinks:
             s.publish(res)  # sinks never block and never raise (they count their failures)
         now = time.monotonic()
+        self.health.check(frame, taken)  # (bookkeeping: after the results are out)
         self.frames_out += 1
         self.last_result = res
         self.last_frame = frame
@@ -239,8 +240,9 @@ class FrameHealth:
         self._last_t = time.monotonic()
         self._was = "open"
 
-    def check(self, frame: Frame) -> None:
-        now = time.monotonic()
+    def check(self, frame: Frame, taken_s: float | None = None) -> None:
+        """After each frame; taken_s: when the loop took it (monotonic; default now)."""
+        now = time.monotonic() if taken_s is None else taken_s
         self._last_t = now
         if now - frame.t_mono_s > self.late_s:
             self.late += 1

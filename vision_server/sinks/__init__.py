@@ -7,7 +7,7 @@ from __future__ import annotations
 import sys
 
 from vision_server.frame import FrameResult
-from vision_server.messages import encode, frame_message
+from vision_server.messages import encode_frame
 
 
 class PrintSink:
@@ -26,7 +26,7 @@ class PrintSink:
 
     def publish(self, res: FrameResult) -> None:
         try:
-            self.stream.write(encode(frame_message(res, self.camera)).decode() + "\n")
+            self.stream.write(encode_frame(res, self.camera).decode() + "\n")
             self.stream.flush()
             self.sent += 1
         except (OSError, ValueError):  # a closed pipe: count it, keep the loop going

@@ -18,7 +18,7 @@ import zenoh
 
 from vision_server.config import ZenohConfig
 from vision_server.frame import FrameResult
-from vision_server.messages import encode, frame_message
+from vision_server.messages import encode_frame
 
 log = logging.getLogger(__name__)
 
@@ -81,7 +81,7 @@ class ZenohSink:
         if self._pub is None:
             return
         try:
-            self._pub.put(encode(frame_message(res, self.camera)))
+            self._pub.put(encode_frame(res, self.camera))
             self.sent += 1
         except Exception as e:  # noqa: BLE001 - zenoh errors must not reach the loop
             self.failed += 1
