@@ -62,8 +62,8 @@ class Detections:
 
     @property
     def ball_px(self) -> tuple[float, float] | None:
-        b = self.points_px[-1]
-        return (float(b[0]), float(b[1])) if np.isfinite(b[0]) else None
+        u, v = self.points_px[-1].tolist()
+        return (u, v) if math.isfinite(u) else None
 
 
 class ScaleMap:
@@ -158,10 +158,8 @@ class Detector:
                                       self._ball_area_cm2, 0.3 * cfg.ball_min_fraction,
                                       2 * cfg.ball_max_fraction])
         self._no_grid, self._no_jac = np.zeros((0, 0)), np.zeros((0, 0, 2, 2))
-
-    def _class_ids(self) -> np.ndarray:
-        c = self.colors  # (swapped for a rebuilt table when the light changes)
-        return np.array([c.background_id, c.ball_id, c.line_id])
+        # (the same in every table built for this layout, also after the light changes)
+        self._class_ids = np.array([colors.background_id, colors.ball_id, colors.line_id])
 
     # --- scale ---------------------------------------------------------------------------
 
@@ -245,11 +243,11 @@ class Detector:
         # then the best candidate by size, roundness and continuity with the last ball.
         keep, points, conf, ids, dropped, best, score = kernels.fine(
             src, corners, centres, r, 2 * half + 1, self.colors.lut, SEED_BIT,
-            self.colors.nominal_bgr, self._class_ids(), seed_cls, seeds_s, seeds_m,
+            self.colors.nominal_bgr, self._class_ids, seed_cls, seeds_s, seeds_m,
             self._id_index, self._geo, self._limits, alt_blob,
             alt_way, 0.75 * lay.size_cm, ball_s, ball_r, self._ball_par, self._last_ball, red)
-        det = Detections(seed_cls[keep] - 1, ids, _full(points, red), conf,
-                         candidates=r + nb, dropped=dropped)
+        det = Detections(seed_cls[keep] - 1, ids, _full(points, red) if red > 1 else points,
+                         conf, candidates=r + nb, dropped=dropped)
         if best >= 0:
             self._last_ball = det.points_px[-1].copy()
             det.ball_confidence = min(1.0, score)
