@@ -27,6 +27,11 @@ if [ ! -f /etc/vision-server/vision-server.toml ]; then
   echo "install.sh: wrote /etc/vision-server/vision-server.toml: set source.spec, the camera height and zenoh.listen for your field"
 fi
 "$prefix/.venv/bin/vision-server" config --config /etc/vision-server/vision-server.toml >/dev/null
+# Compile the detector's kernels once now, into the cache the service reads (see the unit).
+mkdir -p /var/lib/vision-server/numba-cache
+NUMBA_CACHE_DIR=/var/lib/vision-server/numba-cache "$prefix/.venv/bin/python" -c \
+  "from vision_server.detect import kernels; kernels.warm_up()"
+chown -R vision:vision /var/lib/vision-server
 
 install -m 0644 "$here/deploy/vision-server.service" /etc/systemd/system/vision-server.service
 install -m 0644 "$here/deploy/99-vision-server.rules" /etc/udev/rules.d/99-vision-server.rules

@@ -48,14 +48,12 @@ def field_polygon(cfg: Config) -> np.ndarray:
     return np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]], float)
 
 
-def points_in_polygon(poly: np.ndarray, pts: np.ndarray, box: tuple | None = None) -> np.ndarray:
+def points_in_polygon(poly: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """Even-odd test for each point (any simple polygon; an axis-aligned rectangle, the
-    default mask, by four comparisons, with its `box` (lo, hi) when the caller has it)."""
+    default mask, by four comparisons)."""
     pts = np.asarray(pts, float).reshape(-1, 2)
-    if box is None and len(poly) == 4 and _axis_aligned(poly):
-        box = poly.min(axis=0), poly.max(axis=0)
-    if box is not None:
-        lo, hi = box
+    if len(poly) == 4 and _axis_aligned(poly):
+        lo, hi = poly.min(axis=0), poly.max(axis=0)
         return ((pts[:, 0] >= lo[0]) & (pts[:, 0] <= hi[0]) & (pts[:, 1] >= lo[1])
                 & (pts[:, 1] <= hi[1]))
     x, y = pts[:, 0:1], pts[:, 1:2]

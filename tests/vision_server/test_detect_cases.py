@@ -95,6 +95,19 @@ def test_objects_outside_the_field_mask_are_ignored():
     assert res.ball is None and res.outside_mask == 2
 
 
+def test_a_field_mask_that_is_not_a_rectangle():
+    # A pentagon (the corner x > 60, y > 20 cut off): the even-odd test, not the box's.
+    cfg = with_overrides(Config(), {"field.mask_cm": [[-110.0, -90.0], [110.0, -90.0],
+                                                       [110.0, 20.0], [60.0, 90.0],
+                                                       [-110.0, 90.0]]})
+    robots = [RobotState("yellow", 0, 50.0, 20.0, 0.0),
+              RobotState("blue", 1, 95.0, 70.0, 0.0),    # in the cut-off corner
+              RobotState("blue", 2, -60.0, 60.0, 1.0)]
+    res, _ = _run(robots, BallState(100.0, 60.0, 2.135), cfg=cfg)
+    assert set(_by_key(res)) == {("yellow", 0), ("blue", 2)}
+    assert res.ball is None and res.outside_mask == 2
+
+
 def test_robot_at_the_image_edge():
     from calib.board import BoardSpec, Correspondences
     from calib.camera import Camera

@@ -141,15 +141,13 @@ class Detector:
         tp, lp = lay.team_patch, lay.left_patch
         self._team_area_cm2 = tp.area_cm2
         self._id_area_cm2 = lp.area_cm2 * 2
-        self._a_team, self._a_front = tp.centre[0], lp.centre[0]
+        self._a_team = tp.centre[0]
         self._lever_cm = lay.lever_cm
         self._team_rect = (tp.a_min, tp.a_max, tp.b_min, tp.b_max)
-        self._front_rect = (lp.a_min, lp.a_max, lay.right_patch.b_min, lp.b_max)
-        self.n_classes = len(colors.names)
         self._id_index = np.full(256, -1, np.int64)  # class -> index among the ID colours
         self._id_index[list(colors.id_ids)] = np.arange(len(colors.id_ids))
         self._geo = np.array([self._lever_cm, lay.half, self._a_team, *self._team_rect,
-                              *self._front_rect[:2], GROW_ACROSS_PX], float)
+                              lp.a_min, lp.a_max, GROW_ACROSS_PX], float)
         self._limits = np.array([self._team_area_cm2, self._id_area_cm2, cfg.min_patch_fraction,
                                  cfg.max_patch_fraction, cfg.min_confidence], float)
         self._ball_area_cm2 = math.pi * self.ball_r_cm ** 2
