@@ -17,10 +17,14 @@ at start-up, so that the first frame is not the one that waits.
 
 from __future__ import annotations
 
+import logging
 import math
+import time
 
 import numpy as np
 from numba import njit
+
+log = logging.getLogger(__name__)
 
 # numpy error model: a division by zero gives inf or NaN (handled) instead of raising
 _JIT = {"cache": True, "nogil": True, "error_model": "numpy"}
@@ -800,6 +804,7 @@ def warm_up() -> None:
     global _warm
     if _warm:
         return
+    t0 = time.monotonic()
     i8, u1 = np.int64, np.uint8
     lut = np.zeros(65536, u1)
     coarse(np.zeros((2, 4, 1), np.uint16)[:, ::2, 0], lut, 0x80)  # a strided view
@@ -820,3 +825,6 @@ def warm_up() -> None:
     box = np.ones(2)
     place(pt, pt, np.ones(3), one, np.ones((1, 1), np.bool_), box, box, 0)
     _warm = True
+    took_s = time.monotonic() - t0
+    if took_s > 2.0:  # compiled, not loaded: say why start-up waited
+        log.info("detector kernels compiled in %.0f s (cached for later starts)", took_s)
