@@ -1,18 +1,20 @@
-"""The fine stage's per-pixel work as compiled loops (numba).
+"""The frame loop's per-pixel work as compiled loops (numba).
 
-Each window is a few hundred pixels, and the work on it is a chain of small steps (unmix a
-seam, a disk, a centroid, an oriented mask, a vote). As numpy array operations that chain is
-some 250 calls per frame, and their fixed cost alone (about 1 ms a frame here) is twice the
-frame loop's whole budget at 640 x 480. As loops it is one call per stage, and the arithmetic
-is a few tens of microseconds.
+A frame's work is a chain of small steps (a class lookup, a blob, a seam's unmixing, a disk,
+a centroid, an oriented mask, a vote). As numpy array operations that chain was some 250 calls
+per frame, and their fixed cost alone (about 1 ms a frame here) was twice the frame loop's
+whole budget at 640 x 480. As loops it is a few calls per frame: `coarse` (the class map and
+its seed blobs), `candidates` and `fine_inputs` (what the blobs are, and what the fine stage
+takes), `fine` (every window's colour fractions, the robots' poses and the ball) and `place`
+(the mapped points' checks and the headings); the others are their parts.
 
-Conventions shared with `windows`: a window is row w of (W, P) arrays, P = n * n pixels in
-row-major order, n = 2 half + 1, pixel (y, x) at offset (x - half, y - half) from the window's
-centre `centre[w]` (integer pixels). Each pixel is a blend of class c1 (share alpha) and class
-c2 (share 1 - alpha). Centroids are NaN where their weight is 0.
+Conventions: a window is n x n pixels, n = 2 half + 1, pixel (y, x) at offset (x - half,
+y - half) from the window's centre (integer pixels). `fractions` lists, per window, only the
+pixels that hold a marker or line colour, each a blend of class c1 (share alpha) and class c2
+(share 1 - alpha). Centroids are NaN where their weight is 0.
 
-The functions are compiled on first use and cached on disk beside this file; `warm_up` does it
-at start-up, so that the first frame is not the one that waits.
+The functions are compiled on first use and cached on disk beside this file (or in
+NUMBA_CACHE_DIR); `warm_up` does it at start-up, so that no frame is the one that waits.
 """
 
 from __future__ import annotations
