@@ -286,6 +286,12 @@ def _unmix_pixel(col, img, mu, y, x, nb, seen):
     return best_a, best_1, best_2
 
 
+@njit(inline="always", **_JIT)
+def _share(alpha, c1, c2, k):
+    """The share of a pixel blended from c1 (share alpha) and c2 (the rest) that is k."""
+    return (alpha if c1 == k else 0.0) + (1.0 - alpha if c2 == k else 0.0)
+
+
 @njit(**_JIT)
 def _disk_centroid(du, dv, wt, cnt, cu, cv, qu, qv, radius):
     """Weight and centroid of the first cnt listed pixels' wt (offsets du, dv from the window
@@ -350,7 +356,7 @@ def poses(start, pdu, pdv, c1, c2, alpha, centre, seeds, team_cls, s, mj, id_ind
         for e in range(start[i], start[i + 1]):
             a_, k1, k2 = alpha[e], c1[e], c2[e]
             j1, j2 = id_index[k1], id_index[k2]
-            t_w = (a_ if k1 == tc else 0.0) + (1.0 - a_ if k2 == tc else 0.0)
+            t_w = _share(a_, k1, k2, tc)
             i_w = (a_ if j1 >= 0 else 0.0) + (1.0 - a_ if j2 >= 0 else 0.0)
             if t_w > 0 or i_w > 0:
                 du[cnt], dv[cnt] = pdu[e], pdv[e]
@@ -430,12 +436,12 @@ def poses(start, pdu, pdv, c1, c2, alpha, centre, seeds, team_cls, s, mj, id_ind
                 continue
             a_, j1, j2 = share[q], j1s[q], j2s[q]
             if bb[q] > -grow_b:
-                wl = (a_ if j1 == kl else 0.0) + (1.0 - a_ if j2 == kl else 0.0)
+                wl = _share(a_, j1, j2, kl)
                 ml += wl
                 lsu += wl * du[q]
                 lsv += wl * dv[q]
             if bb[q] < grow_b:
-                wr = (a_ if j1 == kr else 0.0) + (1.0 - a_ if j2 == kr else 0.0)
+                wr = _share(a_, j1, j2, kr)
                 mr += wr
                 rsu += wr * du[q]
                 rsv += wr * dv[q]
@@ -463,7 +469,7 @@ def ball_moments(start, pdu, pdv, c1, c2, alpha, first, centre, pts, r_px, ball_
         r2 = (1.5 * r) ** 2
         for e in range(e0, e1):
             a_, k1, k2 = alpha[e], c1[e], c2[e]
-            wp = (a_ if k1 == ball_id else 0.0) + (1.0 - a_ if k2 == ball_id else 0.0)
+            wp = _share(a_, k1, k2, ball_id)
             du, dv = pdu[e], pdv[e]
             eu, ev = cu + du - pts[i, 0], cv + dv - pts[i, 1]
             if wp > 0 and eu * eu + ev * ev < r2:
@@ -484,8 +490,8 @@ def ball_moments(start, pdu, pdv, c1, c2, alpha, first, centre, pts, r_px, ball_
             m = su = sv = 0.0
             for e in range(e0, e1):
                 a_, k1, k2 = alpha[e], c1[e], c2[e]
-                ow = (a_ if k1 == ball_id else 0.0) + (1.0 - a_ if k2 == ball_id else 0.0)
-                ww = (a_ if k1 == line_id else 0.0) + (1.0 - a_ if k2 == line_id else 0.0)
+                ow = _share(a_, k1, k2, ball_id)
+                ww = _share(a_, k1, k2, line_id)
                 du, dv = pdu[e], pdv[e]
                 eu, ev = cu + du - qu, cv + dv - qv
                 e2 = eu * eu + ev * ev
