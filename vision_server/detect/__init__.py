@@ -201,12 +201,12 @@ class Detector:
             sm.jac_grid if sm.grid is not None else self._no_jac, sm.sx, sm.sy,
             sm.default or self._auto_scale or 1.0, ball_code, self._plan_consts)
         seed_blob = np.flatnonzero(role > 0)
-        alts = None
         if (role > 1).any():
-            seed_blob, seed_px, alts = self._split_blobs(cls, kinds, blobs, role, seed_blob,
-                                                         step)
+            seed_blob, seed_px, alt_blob, alt_way = self._split_blobs(cls, kinds, blobs, role,
+                                                                      seed_blob, step)
         else:
             seed_px = blobs[seed_blob, 1:]
+            alt_blob = alt_way = np.full(len(seed_blob), -1)
         # From here on in the fine stage's pixels (reduced `red` times; see `windows`).
         centres, seed_cls, seeds_s, seeds_m, ball_s, ball_r, half = kernels.fine_inputs(
             kinds, blobs, role, s, jac, seed_blob, seed_px, red, SEED_BIT, self.ball_r_cm,
@@ -215,11 +215,6 @@ class Detector:
         if not r and not nb:
             return Detections.none()
         src, corners = windows.source(bgr, centres, half, red, self.colors)
-        if alts is None:
-            alt_blob = alt_way = np.full(r, -1)
-        else:
-            alt_blob = np.array([a[0] if a else -1 for a in alts], int)
-            alt_way = np.array([a[1] if a else -1 for a in alts], int)
         # The fine stage (`kernels.fine`), per robot:
         # 0. the team patch's core around the seed, then the ID colour around that, pulled
         #    towards its densest part (mean shift): a touching neighbour's ID squares are in
@@ -254,14 +249,15 @@ class Detector:
     def _split_blobs(self, cls, kinds, blobs, role, seed_idx, step):
         """Seeds where some blobs hold several same-team patches (touching robots): each such
         blob split. Where the blob's shape leaves two ways to split it, both go to the fine
-        stage and the one whose patterns read best wins (`alts`: per seed, (blob, way) or
-        None)."""
-        idx, pts, alts = [], [], []
+        stage and the one whose patterns read best wins. Returns each seed's blob and point,
+        and the blob it was split from and the way (both -1 where it was not split)."""
+        idx, pts, alt_blob, alt_way = [], [], [], []
         for i in seed_idx.tolist():
             if role[i] == 1:
                 idx.append(i)
                 pts.append(blobs[i, 1:])
-                alts.append(None)
+                alt_blob.append(-1)
+                alt_way.append(-1)
                 continue
             k = int(kinds[i]) & ~SEED_BIT
             area, u, v = blobs[i].tolist()
@@ -269,8 +265,10 @@ class Detector:
                 for c in way:
                     idx.append(i)
                     pts.append(c)
-                    alts.append((i, alt))
-        return np.array(idx, int), np.array(pts, float).reshape(-1, 2), alts
+                    alt_blob.append(i)
+                    alt_way.append(alt)
+        return (np.array(idx, int), np.array(pts, float).reshape(-1, 2), np.array(alt_blob, int),
+                np.array(alt_way, int))
 
     def _split(self, cls, u, v, area, step, k, n) -> list[list[tuple[float, float]]]:
         """Ways to split a blob that holds n team patches: lists of n centres each."""
