@@ -215,25 +215,11 @@ class Detector:
         if not r and not nb:
             return Detections.none()
         src, corners = windows.source(bgr, centres, half, red, self.colors)
-        # The fine stage (`kernels.fine`), per robot:
-        # 0. the team patch's core around the seed, then the ID colour around that, pulled
-        #    towards its densest part (mean shift): a touching neighbour's ID squares are in
-        #    the first ring too, but they lose the second;
-        # 1, 2. oriented masks of the team patch and the front squares in the current pose,
-        #    laid out in cm through the local map, reaching most of a pixel beyond the patch
-        #    edges for the partial pixels (they keep touching robots apart); the second pass
-        #    starts from the first's pose. (Ending them at the edges across the robot, where
-        #    a touching neighbour's patch lies, was tried: it costs isolated robots more than
-        #    it gives touching ones.)
-        # 3. each ID colour's vote inside the left and the right square, and the front point
-        #    as the midpoint of each square's own colour's centroid;
-        # 4. the confidence, the best way to split a merged blob, no two overlapping tops
-        #    and no pattern twice.
-        # The ball: the orange within the ball's radius (and its edge pixel) of the orange's
-        # centroid, and the white well inside it (a highlight is white, the line colour, and
-        # leaving it out would pull the centre away from it by up to half a centimetre; a
-        # field line is white too, but it only reaches that far in where the ball hides it),
-        # then the best candidate by size, roundness and continuity with the last ball.
+        # The fine stage (`kernels.fine`; the why of each step is there): per robot, the
+        # team patch's core, the ID colour around it, two passes of oriented masks, each ID
+        # colour's vote in its own square, the confidence, the best way to split a merged
+        # blob, no overlapping tops and no pattern twice; then the ball's centre and the best
+        # candidate by size, roundness and continuity with the last ball.
         keep, points, conf, ids, dropped, best, score = kernels.fine(
             src, corners, centres, r, 2 * half + 1, self.colors.lut, SEED_BIT,
             self.colors.nominal_bgr, self._class_ids, seed_cls, seeds_s, seeds_m,

@@ -374,7 +374,9 @@ def poses(start, pdu, pdv, c1, c2, alpha, centre, seeds, team_cls, s, mj, id_ind
             fu, fv = gu, gv
         # 1, 2: oriented masks of the patches in the current pose (they keep touching robots
         # apart); the second pass starts from the first's pose. The masks reach most of a
-        # pixel beyond the patch edges, for the partial pixels.
+        # pixel beyond the patch edges, for the partial pixels. (Ending them at the edges
+        # across the robot, where a touching neighbour's patch lies, was tried: it costs
+        # isolated robots more than it gives touching ones.)
         grow, grow_b = 0.8 / si, grow_px / si  # a pixel's reach, in cm
         ta_mid, ta_half = (a0 + a1) / 2, (a1 - a0) / 2 + grow
         fa_mid, fa_half = (fa0 + fa1) / 2, (fa1 - fa0) / 2 + grow
